@@ -1,0 +1,186 @@
+"""Workflow files: pydantic models (the source of ``schemas/workflow.schema.json``) and loading.
+
+A workflow is YAML. Relative paths resolve against the folder holding the workflow file.
+Unknown keys and wrong types are rejected with the file, the key path and what was expected.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+)
+
+from pipeline.errors import WorkflowError
+from pipeline.types import VerticalUnit
+
+
+def _resolve(path: Path, info: ValidationInfo) -> Path:
+    base = (info.context or {}).get("base_dir")
+    if base is not None and not path.is_absolute():
+        return (Path(base) / path).resolve()
+    return path
+
+
+#: A filesystem path; relative paths resolve against the workflow file's folder.
+WorkflowPath = Annotated[Path, AfterValidator(_resolve)]
+
+
+class StrictModel(BaseModel):
+    """Base of every config model: unknown keys are errors, instances are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Inputs(StrictModel):
+    """Survey inputs. Each raster may have its own CRS, resolution and extent."""
+
+    orthophoto: WorkflowPath | None = Field(
+        None, description="Orthophoto GeoTIFF (RGB or RGBA, uint8 or uint16)."
+    )
+    dsm: WorkflowPath = Field(description="Digital surface model GeoTIFF (float, elevations).")
+    dtm: WorkflowPath = Field(description="Digital terrain model GeoTIFF (float, elevations).")
+    vertical_unit: VerticalUnit | None = Field(
+        None,
+        description=(
+            "Unit of DSM/DTM values when their CRS does not state one. Required when the "
+            "values are implausible as metres or the horizontal CRS is in feet."
+        ),
+    )
+    records: WorkflowPath | None = Field(
+        None, description="Public building records (any OGR vector source), for `crosscheck`."
+    )
+
+
+class GridConfig(StrictModel):
+    """The working grid every raster is resampled onto."""
+
+    resolution_m: float | None = Field(
+        None, gt=0, description="Pixel size in metres (default: the orthophoto's, else the DSM's)."
+    )
+    origin_m: tuple[float, float] = Field(
+        (0.0, 0.0),
+        description="Pixel edges fall on origin + k * resolution (working CRS, metres).",
+    )
+    extent: Literal["intersection", "union"] = Field(
+        "intersection", description="Grid extent from the input rasters' footprints."
+    )
+
+
+class TilingConfig(StrictModel):
+    """The tile grid used by every per-tile stage after ingest."""
+
+    tile_size_m: float = Field(100.0, gt=0, description="Core tile edge, metres.")
+    overlap_m: float = Field(8.0, ge=0, description="Margin read around each core, metres.")
+
+
+class IngestParams(StrictModel):
+    """Parameters of the `ingest` stage."""
+
+    chunk_size_px: int = Field(
+        1024, ge=64, le=8192, description="Edge of the windows ingest works in, pixels."
+    )
+    elevation_resampling: Literal["bilinear", "cubic", "nearest"] = "bilinear"
+    imagery_resampling: Literal["auto", "nearest", "average", "bilinear"] = Field(
+        "auto", description="auto: average when downsampling by more than 1.5x, else nearest."
+    )
+    compression: Literal["deflate", "zstd", "lzw"] = "deflate"
+    cog_blocksize_px: int = Field(512, ge=128, le=4096)
+
+
+class StagesConfig(StrictModel):
+    """Per-stage parameters, one sub-model per stage."""
+
+    ingest: IngestParams = IngestParams()
+
+
+class Workflow(StrictModel):
+    """A twin-pipeline workflow file."""
+
+    name: str = Field("twin", min_length=1, description="Name shown in logs and the manifest.")
+    inputs: Inputs
+    crs: str | None = Field(
+        None,
+        description=(
+            "Working CRS (EPSG code or WKT), projected and metric. Default: the inputs' projected "
+            "CRS; a geographic-only input gets the UTM zone of its centre."
+        ),
+    )
+    grid: GridConfig = GridConfig()
+    tiling: TilingConfig = TilingConfig()
+    stages: StagesConfig = StagesConfig()
+    output: WorkflowPath = Field(Path("out"), description="Output folder (OUT).")
+
+    @field_validator("crs")
+    @classmethod
+    def _projected_crs(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        from pyproj import CRS
+        from pyproj.exceptions import CRSError as ProjCRSError
+
+        try:
+            crs = CRS.from_user_input(value)
+        except ProjCRSError as exc:
+            raise ValueError(f"not a CRS PROJ understands ({exc})") from None
+        if not crs.is_projected:
+            raise ValueError("the working CRS must be projected (metric), e.g. a UTM zone")
+        return value
+
+
+def _format_errors(path: Path, exc: ValidationError) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key (check spelling; see schemas/workflow.schema.json)"
+        elif "input" in err and err["type"] != "missing":
+            msg = f"{msg}, got {err['input']!r}"
+        lines.append(f"{path}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_workflow(data: Any, *, path: Path) -> Workflow:
+    """Validate already-parsed YAML ``data`` of the workflow file at ``path``."""
+    if not isinstance(data, dict):
+        raise WorkflowError("expected a mapping at the top level", path=path)
+    try:
+        return Workflow.model_validate(data, context={"base_dir": path.resolve().parent})
+    except ValidationError as exc:
+        raise WorkflowError(_format_errors(path, exc)) from None
+
+
+def load_workflow(path: str | Path) -> Workflow:
+    """Read and validate the workflow YAML at ``path``.
+
+    Raises
+    ------
+    WorkflowError
+        The file is missing, is not YAML, or fails validation (message lists every problem
+        with its key path).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise WorkflowError("workflow file not found", path=path) from None
+    except OSError as exc:
+        raise WorkflowError(f"cannot read workflow file ({exc.strerror})", path=path) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else None
+        raise WorkflowError(f"not valid YAML ({getattr(exc, 'problem', exc)})", path=path,
+                            field=where) from None
+    return parse_workflow(data, path=path)

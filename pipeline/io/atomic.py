@@ -1,0 +1,66 @@
+"""Atomic file output: write to a temporary path in the same folder, then rename.
+
+A reader (or a resumed run) never sees a half-written file at a final path: either the old
+content, the new content, or nothing. Temporary names start with ``.`` and contain ``.tmp-``
+so that :func:`remove_stale_temporaries` can clean what a killed run left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import uuid
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+TMP_MARKER = ".tmp-"
+
+
+def temporary_sibling(path: Path) -> Path:
+    """A unique temporary path beside ``path`` that keeps its suffix (GDAL picks drivers by it)."""
+    return path.with_name(f".{path.stem}{TMP_MARKER}{uuid.uuid4().hex[:12]}{path.suffix}")
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path to write; on success rename it to ``path``, on error delete it."""
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_sibling(final)
+    try:
+        yield tmp
+        os.replace(tmp, final)
+    except BaseException:
+        # Some writers (GDAL) leave side files such as .aux.xml or .ovr next to the temporary.
+        for leftover in final.parent.glob(tmp.name + "*"):
+            leftover.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` as indented, key-sorted JSON (stable bytes for stable content)."""
+    text = json.dumps(obj, indent=2, sort_keys=True, ensure_ascii=False, allow_nan=False) + "\n"
+    write_bytes_atomic(path, text.encode("utf-8"))
+
+
+def remove_stale_temporaries(root: str | Path) -> int:
+    """Delete temporaries left by a killed run under ``root``; returns how many were removed.
+
+    Only call while holding the run lock of ``root``: a live run's temporaries look the same.
+    """
+    n = 0
+    for p in Path(root).rglob(f".*{TMP_MARKER}*"):
+        if p.is_file():
+            p.unlink(missing_ok=True)
+            n += 1
+    return n

@@ -1,0 +1,136 @@
+"""Writing GeoTIFF chunks and assembling them into Cloud Optimized GeoTIFFs, window by window."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from xml.sax.saxutils import escape
+
+import numpy as np
+import rasterio
+import rasterio.shutil
+from affine import Affine
+
+from pipeline.io.atomic import atomic_path
+
+#: GDAL settings for workers: a bounded block cache keeps memory independent of survey size.
+GDAL_ENV = {"GDAL_CACHEMAX": 256, "GDAL_NUM_THREADS": 1}
+
+_GDAL_TYPES = {"uint8": "Byte", "float32": "Float32", "uint16": "UInt16", "int16": "Int16"}
+
+
+def write_geotiff(
+    path: Path,
+    data: np.ndarray,
+    *,
+    crs_wkt: str,
+    transform: Affine,
+    nodata: float | None,
+    compression: str = "deflate",
+    alpha: bool = False,
+) -> None:
+    """Write a (bands, rows, cols) array as a tiled GeoTIFF, atomically."""
+    bands, height, width = data.shape
+    profile = dict(
+        driver="GTiff",
+        width=width,
+        height=height,
+        count=bands,
+        dtype=data.dtype.name,
+        crs=crs_wkt,
+        transform=transform,
+        nodata=nodata,
+        compress=compression,
+        tiled=True,
+        blockxsize=256,
+        blockysize=256,
+    )
+    if alpha:
+        profile["photometric"] = "RGB"
+        profile["alpha"] = "YES"
+    with atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as dst:
+        dst.write(data)
+
+
+def _vrt_xml(
+    chunks: Sequence[tuple[Path, tuple[int, int, int, int]]],
+    *,
+    crs_wkt: str,
+    transform: Affine,
+    width: int,
+    height: int,
+    dtype: str,
+    bands: int,
+    nodata: float | None,
+    alpha: bool,
+) -> str:
+    gt = (transform.c, transform.a, transform.b, transform.f, transform.d, transform.e)
+    parts = [
+        f'<VRTDataset rasterXSize="{width}" rasterYSize="{height}">',
+        f'<SRS dataAxisToSRSAxisMapping="1,2">{escape(crs_wkt)}</SRS>',
+        f"<GeoTransform>{', '.join(repr(float(v)) for v in gt)}</GeoTransform>",
+    ]
+    interps = ["Red", "Green", "Blue", "Alpha"] if alpha else ["Gray"] * bands
+    for b in range(1, bands + 1):
+        parts.append(f'<VRTRasterBand dataType="{_GDAL_TYPES[dtype]}" band="{b}">')
+        if nodata is not None:
+            parts.append(f"<NoDataValue>{nodata!r}</NoDataValue>")
+        parts.append(f"<ColorInterp>{interps[b - 1]}</ColorInterp>")
+        for path, (col, row, w, h) in chunks:
+            parts.append(
+                "<SimpleSource>"
+                f'<SourceFilename relativeToVRT="0">{escape(str(path))}</SourceFilename>'
+                f"<SourceBand>{b}</SourceBand>"
+                f'<SrcRect xOff="0" yOff="0" xSize="{w}" ySize="{h}"/>'
+                f'<DstRect xOff="{col}" yOff="{row}" xSize="{w}" ySize="{h}"/>'
+                "</SimpleSource>"
+            )
+        parts.append("</VRTRasterBand>")
+    parts.append("</VRTDataset>")
+    return "\n".join(parts)
+
+
+def mosaic_to_cog(
+    chunks: Sequence[tuple[Path, tuple[int, int, int, int]]],
+    out_path: Path,
+    *,
+    crs_wkt: str,
+    transform: Affine,
+    width: int,
+    height: int,
+    dtype: str,
+    bands: int,
+    nodata: float | None,
+    alpha: bool = False,
+    compression: str = "deflate",
+    blocksize: int = 512,
+) -> None:
+    """Assemble non-overlapping chunk GeoTIFFs into one COG at ``out_path``, atomically.
+
+    ``chunks`` pairs each file with its (col_off, row_off, width, height) in the full grid.
+    GDAL streams the VRT into the COG driver block by block, so memory is bounded by
+    GDAL_CACHEMAX, not by the grid size.
+    """
+    xml = _vrt_xml(
+        chunks, crs_wkt=crs_wkt, transform=transform, width=width, height=height,
+        dtype=dtype, bands=bands, nodata=nodata, alpha=alpha,
+    )
+    with atomic_path(out_path) as tmp:
+        vrt = tmp.with_suffix(".vrt")
+        vrt.write_text(xml)
+        try:
+            with rasterio.Env(**GDAL_ENV):
+                rasterio.shutil.copy(
+                    vrt,
+                    tmp,
+                    driver="COG",
+                    COMPRESS=compression.upper(),
+                    PREDICTOR="YES",
+                    BLOCKSIZE=blocksize,
+                    OVERVIEWS="AUTO",
+                    RESAMPLING="AVERAGE",
+                    BIGTIFF="IF_SAFER",
+                    NUM_THREADS=1,
+                )
+        finally:
+            vrt.unlink(missing_ok=True)

@@ -1,0 +1,256 @@
+"""Reading and checking input rasters; writing GeoTIFFs and Cloud Optimized GeoTIFFs.
+
+Every check here runs before any work and raises a :class:`~pipeline.errors.UserInputError`
+subclass naming the file and what was expected, never a GDAL traceback.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rasterio
+from pyproj import CRS as ProjCRS
+from rasterio.enums import ColorInterp
+from rasterio.errors import RasterioError
+from rasterio.windows import Window
+
+from pipeline.constants import METRES_PER_UNIT, PLAUSIBLE_ELEVATION_M
+from pipeline.errors import CRSError, InputDataError, InputIOError
+from pipeline.types import BBox, RasterRole, VerticalUnit
+
+#: Longest edge of the decimated read used to check a raster's values (pixels).
+_PREVIEW_PX = 512
+
+_UNIT_NAMES: dict[str, VerticalUnit] = {
+    "metre": "metre",
+    "meter": "metre",
+    "foot": "foot",
+    "us survey foot": "us_survey_foot",
+    "foot_us": "us_survey_foot",
+}
+
+
+@dataclass(frozen=True)
+class RasterInfo:
+    """What a checked input raster is.
+
+    ``scale_to_m`` converts stored elevations to metres (1 for imagery); ``rescale`` maps uint16
+    imagery values (low, high) onto 0..255; ``vertical_crs`` names the vertical datum when the
+    raster's CRS carries one.
+    """
+
+    role: RasterRole
+    path: Path
+    crs_wkt: str
+    crs_name: str
+    is_projected: bool
+    bounds: BBox
+    width: int
+    height: int
+    resolution: tuple[float, float]
+    dtype: str
+    band_count: int
+    nodata: float | None
+    rgb_bands: tuple[int, ...] = ()
+    alpha_band: int | None = None
+    scale_to_m: float = 1.0
+    vertical_unit: VerticalUnit | None = None
+    vertical_unit_source: str | None = None
+    vertical_crs: str | None = None
+    rescale: tuple[float, float] | None = None
+
+
+def _open(path: Path) -> rasterio.DatasetReader:
+    if not path.exists():
+        raise InputIOError("file not found", path=path)
+    try:
+        return rasterio.open(path)
+    except RasterioError as exc:
+        raise InputIOError(f"not a readable GeoTIFF/raster (GDAL: {exc})", path=path) from None
+
+
+def _preview(src: rasterio.DatasetReader, path: Path, bands: list[int]) -> np.ma.MaskedArray:
+    """A decimated read of ``bands`` plus the last block row (truncated files fail there)."""
+    scale = max(src.width, src.height) / _PREVIEW_PX
+    shape = (len(bands), max(1, int(src.height / max(scale, 1))),
+             max(1, int(src.width / max(scale, 1))))
+    try:
+        data = src.read(bands, out_shape=shape, masked=True)
+        block_h = src.block_shapes[0][0]
+        last = Window(0, max(0, src.height - block_h), src.width, min(block_h, src.height))
+        src.read(bands[0], window=last)
+    except RasterioError as exc:
+        raise InputIOError(f"corrupt or truncated raster (GDAL: {exc})", path=path) from None
+    return data
+
+
+def _crs_of(src: rasterio.DatasetReader, path: Path, role: str) -> ProjCRS:
+    if src.crs is None:
+        raise CRSError(
+            f"the {role} raster has no CRS; expected a georeferenced GeoTIFF "
+            "(set it with `gdal_edit.py -a_srs EPSG:XXXX`)",
+            path=path,
+        )
+    try:
+        return ProjCRS.from_wkt(src.crs.to_wkt())
+    except Exception as exc:  # pyproj raises its own CRSError
+        raise CRSError(f"CRS not understood by PROJ ({exc})", path=path) from None
+
+
+def _vertical_unit(
+    crs: ProjCRS, declared: VerticalUnit | None
+) -> tuple[VerticalUnit | None, str | None, str | None]:
+    """(unit, where it came from, vertical CRS name) from a compound CRS or the workflow."""
+    for sub in crs.sub_crs_list or []:
+        if sub.is_vertical and sub.axis_info:
+            unit = _UNIT_NAMES.get(sub.axis_info[0].unit_name.lower())
+            if unit is not None:
+                return unit, "crs", sub.name
+    if crs.is_vertical and crs.axis_info:
+        unit = _UNIT_NAMES.get(crs.axis_info[0].unit_name.lower())
+        if unit is not None:
+            return unit, "crs", crs.name
+    if declared is not None:
+        return declared, "workflow", None
+    return None, None, None
+
+
+def _horizontal_unit(crs: ProjCRS) -> str:
+    horiz = crs.sub_crs_list[0] if crs.sub_crs_list else crs
+    return horiz.axis_info[0].unit_name.lower() if horiz.axis_info else "unknown"
+
+
+def inspect_raster(
+    path: Path, role: RasterRole, *, vertical_unit: VerticalUnit | None = None
+) -> RasterInfo:
+    """Open and check one input raster.
+
+    Parameters
+    ----------
+    path:
+        GeoTIFF (any GDAL raster) to check.
+    role:
+        ``orthophoto`` (RGB/RGBA, uint8 or uint16) or ``dsm``/``dtm`` (elevations).
+    vertical_unit:
+        The workflow's ``inputs.vertical_unit``, used when the CRS does not state one.
+
+    Raises
+    ------
+    InputIOError
+        Missing, unreadable, corrupt or truncated file.
+    CRSError
+        No CRS, or one PROJ cannot read.
+    InputDataError
+        Wrong band layout or data type, all nodata, rotated grid, or elevations whose unit is
+        unknown and cannot be metres.
+    """
+    with _open(path) as src:
+        crs = _crs_of(src, path, role)
+        if src.transform.b != 0 or src.transform.d != 0:
+            raise InputDataError("rotated or sheared geotransform; expected north-up", path=path)
+        common = dict(
+            role=role,
+            path=path,
+            crs_wkt=src.crs.to_wkt(),
+            crs_name=src.crs.to_string() if src.crs.to_epsg() else crs.name,
+            is_projected=crs.is_projected
+            or bool(crs.sub_crs_list and crs.sub_crs_list[0].is_projected),
+            bounds=tuple(src.bounds),
+            width=src.width,
+            height=src.height,
+            resolution=(abs(src.transform.a), abs(src.transform.e)),
+            dtype=src.dtypes[0],
+            band_count=src.count,
+            nodata=src.nodata,
+        )
+        if role == "orthophoto":
+            return _inspect_imagery(src, path, common)
+        return _inspect_elevation(src, path, crs, common, vertical_unit)
+
+
+def _inspect_imagery(src: rasterio.DatasetReader, path: Path, common: dict) -> RasterInfo:
+    dtype = src.dtypes[0]
+    if dtype not in ("uint8", "uint16"):
+        raise InputDataError(f"orthophoto data type {dtype}; expected uint8 or uint16", path=path)
+    interp = list(src.colorinterp)
+    alpha = next((i + 1 for i, c in enumerate(interp) if c == ColorInterp.alpha), None)
+    colour = [i + 1 for i in range(src.count) if i + 1 != alpha]
+    if len(colour) >= 3:
+        rgb: tuple[int, ...] = tuple(colour[:3])
+    elif len(colour) == 1:
+        rgb = (colour[0],) * 3  # greyscale: replicate into R, G, B
+    else:
+        raise InputDataError(
+            f"orthophoto has {src.count} band(s) ({', '.join(c.name for c in interp)}); "
+            "expected RGB or RGBA",
+            path=path,
+        )
+    preview = _preview(src, path, list(dict.fromkeys(rgb)))
+    mask = src.dataset_mask(out_shape=preview.shape[1:]) > 0
+    if not mask.any():
+        raise InputDataError("orthophoto holds no valid pixel (all masked or alpha 0)", path=path)
+    rescale = None
+    if dtype == "uint16":
+        # Percentile stretch to 8 bit; bounds come from the decimated preview (recorded).
+        values = np.asarray(preview.filled(0))[:, mask]
+        lo, hi = (float(v) for v in np.percentile(values, [0.5, 99.5]))
+        rescale = (lo, hi if hi > lo else lo + 1.0)
+    return RasterInfo(**common, rgb_bands=rgb, alpha_band=alpha, rescale=rescale)
+
+
+def _inspect_elevation(
+    src: rasterio.DatasetReader,
+    path: Path,
+    crs: ProjCRS,
+    common: dict,
+    declared: VerticalUnit | None,
+) -> RasterInfo:
+    role = common["role"]
+    if not np.issubdtype(np.dtype(src.dtypes[0]), np.number):
+        raise InputDataError(f"{role} data type {src.dtypes[0]}; expected numbers", path=path)
+    preview = _preview(src, path, [1])
+    if preview.mask.all() and _all_nodata(src, path):
+        raise InputDataError(f"the {role} raster holds no valid pixel (all nodata)", path=path)
+    unit, source, vertical_crs = _vertical_unit(crs, declared)
+    horiz = _horizontal_unit(crs)
+    valid = preview.compressed().astype("float64")
+    if valid.size:
+        valid = valid * src.scales[0] + src.offsets[0]
+    lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.0, 0.0)
+    if unit is None:
+        if "foot" in horiz or "feet" in horiz:
+            raise InputDataError(
+                f"{role} values have no stated vertical unit and the CRS is in {horiz}; "
+                "add `inputs.vertical_unit: foot` (or us_survey_foot, metre) to the workflow",
+                path=path,
+                field="inputs.vertical_unit",
+            )
+        pmin, pmax = PLAUSIBLE_ELEVATION_M
+        if lo < pmin or hi > pmax:
+            raise InputDataError(
+                f"{role} values span {lo:.1f}..{hi:.1f}, implausible as metres and no vertical "
+                "unit is stated; add `inputs.vertical_unit` (metre, foot, us_survey_foot)",
+                path=path,
+                field="inputs.vertical_unit",
+            )
+        unit, source = "metre", "assumed"
+    return RasterInfo(
+        **common,
+        scale_to_m=METRES_PER_UNIT[unit],
+        vertical_unit=unit,
+        vertical_unit_source=source,
+        vertical_crs=vertical_crs,
+    )
+
+
+def _all_nodata(src: rasterio.DatasetReader, path: Path) -> bool:
+    """Confirm, block by block, that a raster whose preview is empty has no valid pixel."""
+    try:
+        for _, window in src.block_windows(1):
+            if not src.read(1, window=window, masked=True).mask.all():
+                return False
+    except RasterioError as exc:
+        raise InputIOError(f"corrupt or truncated raster (GDAL: {exc})", path=path) from None
+    return True

@@ -1,0 +1,53 @@
+"""What a stage is, to the runner.
+
+A stage declares its name, the stages it depends on, the parameters that key its cache, and a
+``plan`` generator: it yields lists of independent tasks (one list per step), receives their
+results, and finally returns a :class:`StageOutput`. The runner does the execution, caching and
+bookkeeping; the stage never talks to dask.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Generator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+from pipeline.config import Workflow
+from pipeline.runner.tasks import TaskResult, TaskSpec
+
+
+@dataclass
+class StageContext:
+    """What a stage may read: the workflow, the prepared survey, earlier artefacts."""
+
+    workflow: Workflow
+    out_dir: Path
+    survey: Any  # pipeline.stages.ingest.Survey; typed loosely to keep the runner stage-agnostic
+    artifacts: dict[str, str]  # role -> path relative to OUT
+    checksum: Callable[[Path], str]
+
+    def path(self, role: str) -> Path:
+        return self.out_dir / self.artifacts[role]
+
+
+@dataclass
+class StageOutput:
+    """What a stage hands back: new artefacts and manifest fields it fills."""
+
+    artifacts: dict[str, str] = field(default_factory=dict)
+    manifest_updates: dict[str, Any] = field(default_factory=dict)
+
+
+StagePlan = Generator[list[TaskSpec], list[TaskResult], StageOutput]
+
+
+class Stage(Protocol):
+    name: str
+    depends_on: tuple[str, ...]
+
+    def params(self, workflow: Workflow) -> Mapping[str, Any]:
+        """JSON-able parameters of this stage; changing any reruns the stage."""
+        ...
+
+    def plan(self, ctx: StageContext) -> StagePlan: ...

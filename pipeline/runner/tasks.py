@@ -1,0 +1,67 @@
+"""Tasks: the unit of work the runner caches and sends to dask workers."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import StageError
+from pipeline.io.checksum import sha256_file
+
+#: A task function: keyword arguments in, a small JSON-able payload out. It must write its
+#: outputs atomically (pipeline.io.atomic) to the absolute paths it is given.
+TaskFunc = Callable[..., Mapping[str, Any] | None]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One cacheable unit of work.
+
+    Attributes
+    ----------
+    name:
+        Unique within its stage (e.g. ``chunk-r000c001``).
+    func:
+        Module-level function (picklable), run on a worker as ``func(**kwargs)``.
+    kwargs:
+        Arguments; paths in them are absolute.
+    outputs:
+        Files the task writes, relative to OUT.
+    inputs:
+        Files whose content keys the cache (their SHA-256 enters the cache key).
+    params:
+        JSON-able parameters that key the cache (stage parameters, window, grid...).
+    """
+
+    name: str
+    func: TaskFunc
+    kwargs: Mapping[str, Any]
+    outputs: tuple[str, ...]
+    inputs: tuple[Path, ...] = ()
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TaskResult:
+    """What a finished (or cached) task produced."""
+
+    name: str
+    outputs: dict[str, str]  # relative path -> sha256
+    payload: dict[str, Any]
+    cached: bool
+
+
+def execute_task(
+    func: TaskFunc, kwargs: Mapping[str, Any], out_dir: str, outputs: tuple[str, ...]
+) -> tuple[dict[str, str], dict[str, Any]]:
+    """Run one task on a worker; return the outputs' checksums and the task's payload."""
+    payload = func(**kwargs) or {}
+    sums: dict[str, str] = {}
+    for rel in outputs:
+        path = Path(out_dir) / rel
+        if not path.is_file():
+            raise StageError(f"task {func.__name__} did not write its output {rel}")
+        sums[rel] = sha256_file(path)
+    return sums, dict(payload)

@@ -1,0 +1,14 @@
+"""Type aliases shared across the package."""
+
+from __future__ import annotations
+
+from typing import Literal, TypeAlias
+
+BBox: TypeAlias = tuple[float, float, float, float]
+"""(left, bottom, right, top) in the CRS of the object that carries it."""
+
+RasterRole: TypeAlias = Literal["orthophoto", "dsm", "dtm"]
+VerticalUnit: TypeAlias = Literal["metre", "foot", "us_survey_foot"]
+StageName: TypeAlias = Literal[
+    "ingest", "tile", "segment", "heights", "crosscheck", "export", "validate-registrations"
+]
