@@ -28,9 +28,21 @@ def _examples(text: str) -> str:
     return "examples:\n" + textwrap.indent(textwrap.dedent(text).strip(), "  ")
 
 
+LOG_LEVELS = ["DEBUG", "INFO", "WARNING", "ERROR"]
+
+
+def common_options() -> argparse.ArgumentParser:
+    """Options every subcommand also accepts after its name (``twin run WF --log-level DEBUG``)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS,
+                        help="log verbosity (default INFO)")
+    return common
+
+
 def _add_run(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "run",
+        parents=[common_options()],
         help="run a workflow (resumable; finished work is never redone)",
         description="Run every stage of a workflow. Tasks whose inputs, parameters and pipeline "
         "version are unchanged are taken from the cache in OUT.",
@@ -77,6 +89,7 @@ def _shift(value: str) -> tuple[float, float]:
 def _add_sample(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sample",
+        parents=[common_options()],
         help="write a synthetic UAV survey (orthophoto, DSM, DTM, records, truth, workflow)",
         description="Write a synthetic but realistic survey laid out like OpenDroneMap's "
         "outputs, with public records, the truth, and a ready workflow.yaml. Same seed, same "
@@ -112,6 +125,7 @@ def _cmd_sample(args: argparse.Namespace) -> int:
 def _add_schema(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "schema",
+        parents=[common_options()],
         help="write or check the JSON Schemas generated from the models",
         description="JSON Schemas of every file another program may consume, generated from "
         "the pydantic models. --check exits 1 when a checked-in schema is stale.",
@@ -157,10 +171,8 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=_formatter,
     )
     parser.add_argument("--version", action="version", version=f"twin-pipeline {__version__}")
-    parser.add_argument(
-        "--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"],
-        help="log verbosity (default INFO)",
-    )
+    parser.add_argument("--log-level", default="INFO", choices=LOG_LEVELS,
+                        help="log verbosity (default INFO)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_run(sub)
     _add_sample(sub)

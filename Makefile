@@ -1,0 +1,41 @@
+# twin-pipeline: `make demo` runs the bundled sample end to end, `make test` runs every check.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+DEMO   ?= demo
+
+.PHONY: demo test lint schemas bench clean system-deps
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+system-deps:
+	bash scripts/system-deps.sh
+
+demo: system-deps $(VENV)/.installed
+	$(BIN)/twin sample $(DEMO)
+	$(BIN)/twin run $(DEMO)/workflow.yaml
+	@echo "the twin is in $(DEMO)/out (see $(DEMO)/out/manifest.json)"
+
+lint: $(VENV)/.installed
+	$(BIN)/ruff check pipeline tests bench
+	$(BIN)/ruff format --check pipeline tests bench
+
+schemas: $(VENV)/.installed
+	$(BIN)/twin schema --write
+
+test: system-deps $(VENV)/.installed
+	$(BIN)/twin schema --check
+	$(MAKE) lint
+	$(BIN)/python -m pytest -q
+
+bench: $(VENV)/.installed
+	$(BIN)/python bench/run.py --extents 200,400,800 --gsd 0.1
+
+clean:
+	rm -rf $(DEMO) out .pytest_cache

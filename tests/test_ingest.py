@@ -1,0 +1,194 @@
+"""GeoTIFF ingest: values on the working grid, CRS choices, and every bad-input case."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rasterio
+import yaml
+from affine import Affine
+from rasterio.warp import transform_bounds
+from survey_factory import ORIGIN, make_survey, write_raster
+
+from pipeline.cli import main
+from pipeline.config import load_workflow
+from pipeline.errors import CRSError, InputDataError, InputIOError
+from pipeline.runner import RunOptions, run_workflow
+from pipeline.stages.ingest import prepare_survey
+
+OPTS = RunOptions(workers=1)
+
+
+def test_layers_are_cogs_on_the_working_grid_with_ndsm(tmp_path: Path) -> None:
+    wf = make_survey(tmp_path)
+    out = run_workflow(wf, OPTS).out_dir
+    with rasterio.open(tmp_path / "dsm.tif") as src:
+        dsm_in = src.read(1, masked=True)
+    with rasterio.open(tmp_path / "dtm.tif") as src:
+        dtm_in = src.read(1)
+    with rasterio.open(out / "rasters/dsm.tif") as dsm, rasterio.open(
+        out / "rasters/ndsm.tif"
+    ) as ndsm, rasterio.open(out / "rasters/ortho.tif") as ortho:
+        for ds in (dsm, ndsm, ortho):
+            assert ds.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+            assert ds.crs.to_epsg() == 32633
+            assert ds.transform == Affine(0.5, 0, ORIGIN[0], 0, -0.5, ORIGIN[1])
+        # Same grid as the DSM input: values pass through unchanged; nodata stays nodata.
+        got = dsm.read(1, masked=True)
+        assert np.array_equal(got.mask, dsm_in.mask)
+        np.testing.assert_allclose(got.compressed(), dsm_in.compressed(), atol=1e-5)
+        np.testing.assert_allclose(
+            ndsm.read(1, masked=True).compressed(), (dsm_in - dtm_in).compressed(), atol=1e-4
+        )
+        # Orthophoto: 0.25 m input averaged 2x2 onto the 0.5 m grid; alpha 0 where it was 0.
+        rgba = ortho.read()
+        assert ortho.count == 4 and rgba.dtype == np.uint8
+        assert (rgba[3, :5, :5] == 0).all() and (rgba[3, 6:, 6:] == 255).all()
+        with rasterio.open(tmp_path / "odm_orthophoto.tif") as src:
+            red = src.read(1).astype(float)
+        expect = red.reshape(200, 2, 240, 2).mean(axis=(1, 3))
+        assert np.abs(rgba[0, 10:, 10:].astype(float) - expect[10:, 10:]).max() <= 1.0
+
+
+def test_inputs_in_different_crs_are_reprojected(tmp_path: Path) -> None:
+    wf = make_survey(tmp_path)
+    # Rewrite the DTM in geographic coordinates (EPSG:4326): a different CRS and resolution.
+    with rasterio.open(tmp_path / "dtm.tif") as src:
+        w, s, e, n = transform_bounds(src.crs, "EPSG:4326", *src.bounds)
+    lon = np.linspace(w, e, 300)
+    lat = np.linspace(n, s, 250)
+    lon2d, lat2d = np.meshgrid(lon, lat)
+    from pyproj import Transformer
+
+    x, y = Transformer.from_crs("EPSG:4326", "EPSG:32633", always_xy=True).transform(lon2d, lat2d)
+    xx = (x - ORIGIN[0]) / 0.5
+    yy = (ORIGIN[1] - y) / 0.5
+    terrain = (50 + 0.02 * xx + 0.01 * yy).astype("float32")
+    write_raster(
+        tmp_path / "dtm.tif", terrain, crs="EPSG:4326", nodata=-9999.0,
+        transform=Affine((e - w) / 300, 0, w, 0, -(n - s) / 250, n),
+    )
+    out = run_workflow(wf, OPTS).out_dir
+    with rasterio.open(out / "rasters/dtm.tif") as dtm:
+        assert dtm.crs.to_epsg() == 32633  # the projected inputs' CRS wins
+        got = dtm.read(1, masked=True)
+    rows, cols = np.mgrid[0 : got.shape[0], 0 : got.shape[1]]
+    expect = 50 + 0.02 * (cols + 0.5) + 0.01 * (rows + 0.5)
+    inner = ~got.mask
+    inner[:4], inner[-4:], inner[:, :4], inner[:, -4:] = False, False, False, False
+    assert inner.sum() > 0.8 * got.size
+    assert np.abs(got.data[inner] - expect[inner]).max() < 0.02
+
+
+def test_geographic_only_inputs_get_the_utm_zone_of_their_centre(tmp_path: Path) -> None:
+    for name in ("dsm.tif", "dtm.tif"):
+        write_raster(tmp_path / name, np.full((50, 50), 10.0, "float32"), crs="EPSG:4326",
+                     nodata=-9999.0, transform=Affine(1e-5, 0, 127.0, 0, -1e-5, 37.5))
+    (tmp_path / "wf.yaml").write_text("inputs: {dsm: dsm.tif, dtm: dtm.tif}\n")
+    survey = prepare_survey(load_workflow(tmp_path / "wf.yaml"))
+    assert rasterio.crs.CRS.from_wkt(survey.grid.crs).to_epsg() == 32652  # UTM 52N (127 E)
+    # 1e-5 degrees is 0.88 m east and 1.11 m north there; the grid keeps square pixels between.
+    assert 0.88 < survey.grid.resolution_m < 1.11
+
+
+def test_dsm_in_feet_is_converted_when_the_workflow_says_so(tmp_path: Path) -> None:
+    wf = make_survey(tmp_path)
+    with rasterio.open(tmp_path / "dsm.tif", "r+") as dst:
+        data = dst.read(1)
+        dst.write(np.where(data == -9999.0, data, data / 0.3048 + 20000), 1)  # > 9000: not metres
+    with pytest.raises(InputDataError, match="implausible as metres"):
+        prepare_survey(load_workflow(wf))
+    doc = yaml.safe_load(wf.read_text())
+    doc["inputs"]["vertical_unit"] = "foot"
+    wf.write_text(yaml.safe_dump(doc))
+    survey = prepare_survey(load_workflow(wf))
+    assert survey.rasters["dsm"].scale_to_m == 0.3048
+    assert survey.rasters["dsm"].vertical_unit_source == "workflow"
+
+
+def test_vertical_unit_is_read_from_a_compound_crs(tmp_path: Path) -> None:
+    write_raster(tmp_path / "dsm.tif", np.full((20, 20), 3.0, "float32"), crs="EPSG:7415",
+                 nodata=-9999.0, transform=Affine(0.5, 0, 85000, 0, -0.5, 447000))
+    (tmp_path / "dtm.tif").write_bytes((tmp_path / "dsm.tif").read_bytes())
+    (tmp_path / "wf.yaml").write_text("inputs: {dsm: dsm.tif, dtm: dtm.tif}\n")
+    survey = prepare_survey(load_workflow(tmp_path / "wf.yaml"))
+    info = survey.rasters["dsm"]
+    assert (info.vertical_unit, info.vertical_unit_source) == ("metre", "crs")
+    assert info.vertical_crs == "NAP height"
+    assert rasterio.crs.CRS.from_wkt(survey.grid.crs).to_epsg() == 28992
+
+
+# --- bad input: exit code 2, one line naming the file, OUT holds only the manifest ------------
+
+
+def _bad(tmp_path: Path, capsys: pytest.CaptureFixture[str], wf: Path) -> str:
+    code = main(["run", str(wf), "--workers", "1"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1, err
+    out = wf.parent / "out"
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"]
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["status"] == "failed" and manifest["errors"][0]["message"] in err
+    return err
+
+
+def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    wf = make_survey(tmp_path)
+    (tmp_path / "dtm.tif").unlink()
+    err = _bad(tmp_path, capsys, wf)
+    assert f"{tmp_path / 'dtm.tif'}: file not found" in err
+
+
+def test_raster_without_crs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    wf = make_survey(tmp_path)
+    write_raster(tmp_path / "dsm.tif", np.ones((20, 20), "float32"), crs=None)
+    err = _bad(tmp_path, capsys, wf)
+    assert "dsm.tif: the dsm raster has no CRS" in err
+    with pytest.raises(CRSError):
+        prepare_survey(load_workflow(wf))
+
+
+def test_rasters_that_do_not_overlap(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    wf = make_survey(tmp_path)
+    write_raster(tmp_path / "dtm.tif", np.ones((20, 20), "float32"), nodata=-9999.0,
+                 transform=Affine(0.5, 0, ORIGIN[0] + 5000, 0, -0.5, ORIGIN[1]))
+    err = _bad(tmp_path, capsys, wf)
+    assert "the orthophoto and dtm rasters do not overlap" in err
+
+
+def test_dsm_in_feet_without_saying_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    wf = make_survey(tmp_path)
+    # EPSG:2263 (New York Long Island, US survey feet): heights are probably feet too.
+    for name in ("dsm.tif", "dtm.tif"):
+        write_raster(tmp_path / name, np.full((40, 40), 30.0, "float32"), crs="EPSG:2263",
+                     nodata=-9999.0, transform=Affine(1, 0, 1000000, 0, -1, 200000))
+    doc = yaml.safe_load(wf.read_text())
+    del doc["inputs"]["orthophoto"]
+    wf.write_text(yaml.safe_dump(doc))
+    err = _bad(tmp_path, capsys, wf)
+    assert "inputs.vertical_unit" in err and "foot" in err
+
+
+def test_all_nodata_raster(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    wf = make_survey(tmp_path)
+    write_raster(tmp_path / "dtm.tif", np.full((200, 240), -9999.0, "float32"), nodata=-9999.0)
+    err = _bad(tmp_path, capsys, wf)
+    assert "dtm.tif: the dtm raster holds no valid pixel (all nodata)" in err
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage"])
+def test_corrupt_or_truncated_geotiff(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], damage: str
+) -> None:
+    wf = make_survey(tmp_path)
+    dsm = tmp_path / "dsm.tif"
+    data = dsm.read_bytes()
+    dsm.write_bytes(data[: len(data) * 2 // 3] if damage == "truncate" else b"II*\x00" + b"x" * 99)
+    err = _bad(tmp_path, capsys, wf)
+    assert str(dsm) in err and ("corrupt or truncated" in err or "not a readable" in err)
+    with pytest.raises(InputIOError):
+        prepare_survey(load_workflow(wf))
