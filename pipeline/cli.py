@@ -34,8 +34,12 @@ LOG_LEVELS = ["DEBUG", "INFO", "WARNING", "ERROR"]
 def common_options() -> argparse.ArgumentParser:
     """Options every subcommand also accepts after its name (``twin run WF --log-level DEBUG``)."""
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--log-level", choices=LOG_LEVELS, default=argparse.SUPPRESS,
-                        help="log verbosity (default INFO)")
+    common.add_argument(
+        "--log-level",
+        choices=LOG_LEVELS,
+        default=argparse.SUPPRESS,
+        help="log verbosity (default INFO)",
+    )
     return common
 
 
@@ -71,8 +75,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise UserInputError("must be at least 1", field="--workers")
     result = run_workflow(
         args.workflow,
-        RunOptions(out=args.out, workers=args.workers, scheduler=args.scheduler,
-                   force=args.force, stages=args.stages),
+        RunOptions(
+            out=args.out,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            force=args.force,
+            stages=args.stages,
+        ),
     )
     print(format_summary(result))
     return EXIT_OK
@@ -106,8 +115,13 @@ def _add_sample(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--extent-m", type=float, default=400.0, help="edge of the square survey, m")
     p.add_argument("--gsd", type=float, default=0.1, help="ground sampling distance, m/pixel")
     p.add_argument("--crs", default="EPSG:5186", help="projected CRS (default EPSG:5186)")
-    p.add_argument("--records-shift-m", type=_shift, default=(0.0, 0.0), metavar="E,N",
-                   help="shift every public record by E,N metres (tests drift estimation)")
+    p.add_argument(
+        "--records-shift-m",
+        type=_shift,
+        default=(0.0, 0.0),
+        metavar="E,N",
+        help="shift every public record by E,N metres (tests drift estimation)",
+    )
     p.set_defaults(func=_cmd_sample)
 
 
@@ -115,7 +129,11 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     from pipeline.sample import generate_sample
 
     paths = generate_sample(
-        args.dir, seed=args.seed, extent_m=args.extent_m, gsd_m=args.gsd, crs=args.crs,
+        args.dir,
+        seed=args.seed,
+        extent_m=args.extent_m,
+        gsd_m=args.gsd,
+        crs=args.crs,
         records_shift_m=args.records_shift_m,
     )
     print(f"sample survey written to {args.dir}; run it with: twin run {paths.workflow}")
@@ -167,12 +185,14 @@ def build_parser() -> argparse.ArgumentParser:
             twin sample demo && twin run demo/workflow.yaml
             twin run workflows/delft.yaml --workers 2
             twin schema --check
-        """) + "\n\nexit codes: 0 success, 1 a check found problems, 2 user error",
+        """)
+        + "\n\nexit codes: 0 success, 1 a check found problems, 2 user error",
         formatter_class=_formatter,
     )
     parser.add_argument("--version", action="version", version=f"twin-pipeline {__version__}")
-    parser.add_argument("--log-level", default="INFO", choices=LOG_LEVELS,
-                        help="log verbosity (default INFO)")
+    parser.add_argument(
+        "--log-level", default="INFO", choices=LOG_LEVELS, help="log verbosity (default INFO)"
+    )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_run(sub)
     _add_sample(sub)

@@ -181,6 +181,7 @@ def load_workflow(path: str | Path) -> Workflow:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else None
-        raise WorkflowError(f"not valid YAML ({getattr(exc, 'problem', exc)})", path=path,
-                            field=where) from None
+        raise WorkflowError(
+            f"not valid YAML ({getattr(exc, 'problem', exc)})", path=path, field=where
+        ) from None
     return parse_workflow(data, path=path)

@@ -11,7 +11,9 @@ def format_summary(result: RunResult) -> str:
         f"twin-pipeline {m.pipeline_version}: {m.status} in {result.seconds:.1f} s",
         f"  output     {result.out_dir}",
         f"  working    {m.working_crs}, {m.grid.width} x {m.grid.height} px at "
-        f"{m.grid.resolution_m:g} m, {len(m.tiles)} tiles" if m.grid else "",
+        f"{m.grid.resolution_m:g} m, {len(m.tiles)} tiles"
+        if m.grid
+        else "",
         "  stage        status   tasks  run  cached  seconds",
     ]
     for s in m.stages:

@@ -25,8 +25,16 @@ def write_raster(
     if data.ndim == 2:
         data = data[None]
     profile = dict(
-        driver="GTiff", width=data.shape[2], height=data.shape[1], count=data.shape[0],
-        dtype=data.dtype.name, crs=crs, nodata=nodata, tiled=True, blockxsize=64, blockysize=64,
+        driver="GTiff",
+        width=data.shape[2],
+        height=data.shape[1],
+        count=data.shape[0],
+        dtype=data.dtype.name,
+        crs=crs,
+        nodata=nodata,
+        tiled=True,
+        blockxsize=64,
+        blockysize=64,
         transform=transform or Affine(0.5, 0, ORIGIN[0], 0, -0.5, ORIGIN[1]),
     )
     if photometric:
@@ -39,8 +47,15 @@ def write_raster(
 
 
 def make_survey(
-    root: Path, *, width: int = 240, height: int = 200, res: float = 0.5, seed: int = 0,
-    tile_size_m: float = 40.0, chunk_size_px: int = 64, **workflow_extra: object,
+    root: Path,
+    *,
+    width: int = 240,
+    height: int = 200,
+    res: float = 0.5,
+    seed: int = 0,
+    tile_size_m: float = 40.0,
+    chunk_size_px: int = 64,
+    **workflow_extra: object,
 ) -> Path:
     """Write ortho (RGBA), dsm, dtm and workflow.yaml; returns the workflow path."""
     rng = np.random.default_rng(seed)
@@ -59,8 +74,11 @@ def make_survey(
     rgba[:3] = rng.integers(0, 255, (3, height * 2, width * 2), dtype="uint8")
     rgba[3] = 255
     rgba[3, :10, :10] = 0
-    write_raster(root / "odm_orthophoto.tif", rgba,
-                 transform=Affine(res / 2, 0, ORIGIN[0], 0, -res / 2, ORIGIN[1]))
+    write_raster(
+        root / "odm_orthophoto.tif",
+        rgba,
+        transform=Affine(res / 2, 0, ORIGIN[0], 0, -res / 2, ORIGIN[1]),
+    )
     wf = {
         "name": "tiny",
         "inputs": {"orthophoto": "odm_orthophoto.tif", "dsm": "dsm.tif", "dtm": "dtm.tif"},

@@ -9,7 +9,9 @@ def test_grid_snaps_outwards_to_origin_multiples() -> None:
     g = WorkingGrid.from_bounds("EPSG:32633", (10.2, 20.1, 30.0, 40.26), 0.5)
     assert g.bounds == (10.0, 20.0, 30.0, 40.5)
     assert (g.width, g.height) == (40, 41)
-    g2 = WorkingGrid.from_bounds("EPSG:32633", (10.2, 20.1, 30.0, 40.26), 0.5, origin_m=(0.25, 0.25))
+    g2 = WorkingGrid.from_bounds(
+        "EPSG:32633", (10.2, 20.1, 30.0, 40.26), 0.5, origin_m=(0.25, 0.25)
+    )
     assert g2.bounds == (9.75, 19.75, 30.25, 40.75)
 
 

@@ -29,9 +29,11 @@ def test_layers_are_cogs_on_the_working_grid_with_ndsm(tmp_path: Path) -> None:
         dsm_in = src.read(1, masked=True)
     with rasterio.open(tmp_path / "dtm.tif") as src:
         dtm_in = src.read(1)
-    with rasterio.open(out / "rasters/dsm.tif") as dsm, rasterio.open(
-        out / "rasters/ndsm.tif"
-    ) as ndsm, rasterio.open(out / "rasters/ortho.tif") as ortho:
+    with (
+        rasterio.open(out / "rasters/dsm.tif") as dsm,
+        rasterio.open(out / "rasters/ndsm.tif") as ndsm,
+        rasterio.open(out / "rasters/ortho.tif") as ortho,
+    ):
         for ds in (dsm, ndsm, ortho):
             assert ds.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
             assert ds.crs.to_epsg() == 32633
@@ -68,7 +70,10 @@ def test_inputs_in_different_crs_are_reprojected(tmp_path: Path) -> None:
     yy = (ORIGIN[1] - y) / 0.5
     terrain = (50 + 0.02 * xx + 0.01 * yy).astype("float32")
     write_raster(
-        tmp_path / "dtm.tif", terrain, crs="EPSG:4326", nodata=-9999.0,
+        tmp_path / "dtm.tif",
+        terrain,
+        crs="EPSG:4326",
+        nodata=-9999.0,
         transform=Affine((e - w) / 300, 0, w, 0, -(n - s) / 250, n),
     )
     out = run_workflow(wf, OPTS).out_dir
@@ -85,8 +90,13 @@ def test_inputs_in_different_crs_are_reprojected(tmp_path: Path) -> None:
 
 def test_geographic_only_inputs_get_the_utm_zone_of_their_centre(tmp_path: Path) -> None:
     for name in ("dsm.tif", "dtm.tif"):
-        write_raster(tmp_path / name, np.full((50, 50), 10.0, "float32"), crs="EPSG:4326",
-                     nodata=-9999.0, transform=Affine(1e-5, 0, 127.0, 0, -1e-5, 37.5))
+        write_raster(
+            tmp_path / name,
+            np.full((50, 50), 10.0, "float32"),
+            crs="EPSG:4326",
+            nodata=-9999.0,
+            transform=Affine(1e-5, 0, 127.0, 0, -1e-5, 37.5),
+        )
     (tmp_path / "wf.yaml").write_text("inputs: {dsm: dsm.tif, dtm: dtm.tif}\n")
     survey = prepare_survey(load_workflow(tmp_path / "wf.yaml"))
     assert rasterio.crs.CRS.from_wkt(survey.grid.crs).to_epsg() == 32652  # UTM 52N (127 E)
@@ -110,8 +120,13 @@ def test_dsm_in_feet_is_converted_when_the_workflow_says_so(tmp_path: Path) -> N
 
 
 def test_vertical_unit_is_read_from_a_compound_crs(tmp_path: Path) -> None:
-    write_raster(tmp_path / "dsm.tif", np.full((20, 20), 3.0, "float32"), crs="EPSG:7415",
-                 nodata=-9999.0, transform=Affine(0.5, 0, 85000, 0, -0.5, 447000))
+    write_raster(
+        tmp_path / "dsm.tif",
+        np.full((20, 20), 3.0, "float32"),
+        crs="EPSG:7415",
+        nodata=-9999.0,
+        transform=Affine(0.5, 0, 85000, 0, -0.5, 447000),
+    )
     (tmp_path / "dtm.tif").write_bytes((tmp_path / "dsm.tif").read_bytes())
     (tmp_path / "wf.yaml").write_text("inputs: {dsm: dsm.tif, dtm: dtm.tif}\n")
     survey = prepare_survey(load_workflow(tmp_path / "wf.yaml"))
@@ -154,8 +169,12 @@ def test_raster_without_crs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) 
 
 def test_rasters_that_do_not_overlap(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     wf = make_survey(tmp_path)
-    write_raster(tmp_path / "dtm.tif", np.ones((20, 20), "float32"), nodata=-9999.0,
-                 transform=Affine(0.5, 0, ORIGIN[0] + 5000, 0, -0.5, ORIGIN[1]))
+    write_raster(
+        tmp_path / "dtm.tif",
+        np.ones((20, 20), "float32"),
+        nodata=-9999.0,
+        transform=Affine(0.5, 0, ORIGIN[0] + 5000, 0, -0.5, ORIGIN[1]),
+    )
     err = _bad(tmp_path, capsys, wf)
     assert "the orthophoto and dtm rasters do not overlap" in err
 
@@ -164,8 +183,13 @@ def test_dsm_in_feet_without_saying_so(tmp_path: Path, capsys: pytest.CaptureFix
     wf = make_survey(tmp_path)
     # EPSG:2263 (New York Long Island, US survey feet): heights are probably feet too.
     for name in ("dsm.tif", "dtm.tif"):
-        write_raster(tmp_path / name, np.full((40, 40), 30.0, "float32"), crs="EPSG:2263",
-                     nodata=-9999.0, transform=Affine(1, 0, 1000000, 0, -1, 200000))
+        write_raster(
+            tmp_path / name,
+            np.full((40, 40), 30.0, "float32"),
+            crs="EPSG:2263",
+            nodata=-9999.0,
+            transform=Affine(1, 0, 1000000, 0, -1, 200000),
+        )
     doc = yaml.safe_load(wf.read_text())
     del doc["inputs"]["orthophoto"]
     wf.write_text(yaml.safe_dump(doc))

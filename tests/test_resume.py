@@ -22,7 +22,9 @@ TWIN = [sys.executable, "-m", "pipeline.cli"]
 def _start(wf: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen(
         [*TWIN, "run", str(wf), "--out", str(out), "--workers", "2", "--log-level", "WARNING"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        start_new_session=True,
     )
 
 
@@ -52,11 +54,16 @@ def _writing_cog(out: Path) -> bool:
 
 @pytest.mark.slow
 def test_sigkill_at_any_point_then_resume_gives_identical_outputs(tmp_path: Path) -> None:
-    wf = make_survey(tmp_path / "s", width=720, height=640, res=0.5, chunk_size_px=96,
-                     tile_size_m=60.0)
+    wf = make_survey(
+        tmp_path / "s", width=720, height=640, res=0.5, chunk_size_px=96, tile_size_m=60.0
+    )
     ref = tmp_path / "ref"
-    assert subprocess.run([*TWIN, "run", str(wf), "--out", str(ref), "--workers", "2"],
-                          capture_output=True).returncode == 0
+    assert (
+        subprocess.run(
+            [*TWIN, "run", str(wf), "--out", str(ref), "--workers", "2"], capture_output=True
+        ).returncode
+        == 0
+    )
     expected = artefact_sums(ref)
     assert len(expected) > 4 * 56  # 56 chunks x 4 layers, 4 COGs, tiles.json
 
@@ -73,13 +80,15 @@ def test_sigkill_at_any_point_then_resume_gives_identical_outputs(tmp_path: Path
         killed += _kill_when(proc, ready)
     assert killed >= 3, "the run finished before most kill points; make the survey larger"
 
-    final = subprocess.run([*TWIN, "run", str(wf), "--out", str(out), "--workers", "2"],
-                           capture_output=True, text=True)
+    final = subprocess.run(
+        [*TWIN, "run", str(wf), "--out", str(out), "--workers", "2"], capture_output=True, text=True
+    )
     assert final.returncode == 0, final.stderr
     assert artefact_sums(out) == expected
     # Work finished before the kills was not redone.
-    again = subprocess.run([*TWIN, "run", str(wf), "--out", str(out), "--workers", "1"],
-                           capture_output=True, text=True)
+    again = subprocess.run(
+        [*TWIN, "run", str(wf), "--out", str(out), "--workers", "1"], capture_output=True, text=True
+    )
     assert again.returncode == 0
     m = Manifest.read(out)
     assert all(s.tasks_executed == 0 and s.tasks_cached == s.tasks_total for s in m.stages)

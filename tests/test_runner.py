@@ -109,8 +109,11 @@ def test_manifest_records_inputs_grid_tiles_stages_artifacts(survey: Path) -> No
     assert m.grid is not None and (m.grid.width, m.grid.height) == (240, 200)
     assert len(m.tiles) == 3 * 3 and m.tiles[0].id == "r000c000"
     assert m.artifacts == {
-        "ortho": "rasters/ortho.tif", "dsm": "rasters/dsm.tif", "dtm": "rasters/dtm.tif",
-        "ndsm": "rasters/ndsm.tif", "tiles": "tiles.json",
+        "ortho": "rasters/ortho.tif",
+        "dsm": "rasters/dsm.tif",
+        "dtm": "rasters/dtm.tif",
+        "ndsm": "rasters/ndsm.tif",
+        "tiles": "tiles.json",
     }
     assert all((result.out_dir / p).is_file() for p in m.artifacts.values())
     assert [s.status for s in m.stages] == ["done", "done"]

@@ -112,8 +112,15 @@ def mosaic_to_cog(
     GDAL_CACHEMAX, not by the grid size.
     """
     xml = _vrt_xml(
-        chunks, crs_wkt=crs_wkt, transform=transform, width=width, height=height,
-        dtype=dtype, bands=bands, nodata=nodata, alpha=alpha,
+        chunks,
+        crs_wkt=crs_wkt,
+        transform=transform,
+        width=width,
+        height=height,
+        dtype=dtype,
+        bands=bands,
+        nodata=nodata,
+        alpha=alpha,
     )
     with atomic_path(out_path) as tmp:
         vrt = tmp.with_suffix(".vrt")

@@ -74,8 +74,11 @@ def _open(path: Path) -> rasterio.DatasetReader:
 def _preview(src: rasterio.DatasetReader, path: Path, bands: list[int]) -> np.ma.MaskedArray:
     """A decimated read of ``bands`` plus the last block row (truncated files fail there)."""
     scale = max(src.width, src.height) / _PREVIEW_PX
-    shape = (len(bands), max(1, int(src.height / max(scale, 1))),
-             max(1, int(src.width / max(scale, 1))))
+    shape = (
+        len(bands),
+        max(1, int(src.height / max(scale, 1))),
+        max(1, int(src.width / max(scale, 1))),
+    )
     try:
         data = src.read(bands, out_shape=shape, masked=True)
         block_h = src.block_shapes[0][0]

@@ -64,9 +64,9 @@ class CacheStore:
             out = self.out_dir / rel
             if not out.is_file():
                 return None
-            if tuple(file_stamp(out)) != (info["size"], info["mtime_ns"]):
-                if sha256_file(out) != info["sha256"]:
-                    return None
+            changed = tuple(file_stamp(out)) != (info["size"], info["mtime_ns"])
+            if changed and sha256_file(out) != info["sha256"]:
+                return None
         return TaskResult(
             name=task,
             outputs={rel: info["sha256"] for rel, info in rec["outputs"].items()},

@@ -51,8 +51,14 @@ class DaskExecutor:
 
         if not log.isEnabledFor(logging.DEBUG):
             # distributed configures its loggers at import; keep only its warnings.
-            for name in ("distributed", "distributed.scheduler", "distributed.nanny",
-                         "distributed.worker", "distributed.core", "distributed.http"):
+            for name in (
+                "distributed",
+                "distributed.scheduler",
+                "distributed.nanny",
+                "distributed.worker",
+                "distributed.core",
+                "distributed.http",
+            ):
                 logging.getLogger(name).setLevel(logging.WARNING)
 
         if self.scheduler:

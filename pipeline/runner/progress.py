@@ -34,7 +34,10 @@ class StageProgress:
         if self.done == self.total or now - self._last_log >= self._every:
             self._last_log = now
             log.info(
-                "%s: %d/%d tasks done (%.1f s)", self.stage, self.done, self.total,
+                "%s: %d/%d tasks done (%.1f s)",
+                self.stage,
+                self.done,
+                self.total,
                 now - self.start,
             )
 

@@ -148,8 +148,9 @@ def _run_locked(
     survey.describe(manifest)
     manifest.write(out_dir)
 
-    last = max((i for i, s in enumerate(ordered) if selected is None or s.name in selected),
-               default=-1)
+    last = max(
+        (i for i, s in enumerate(ordered) if selected is None or s.name in selected), default=-1
+    )
     cache = CacheStore(out_dir)
     produced: dict[str, str] = {}  # absolute path -> sha256 of files written in this run
 
@@ -164,8 +165,14 @@ def _run_locked(
         for stage in ordered[: last + 1]:
             run_it = selected is None or stage.name in selected
             _run_stage(
-                stage, ctx, executor, cache, manifest, produced,
-                execute=run_it, force=options.force and run_it,
+                stage,
+                ctx,
+                executor,
+                cache,
+                manifest,
+                produced,
+                execute=run_it,
+                force=options.force and run_it,
             )
             manifest.write(out_dir)
     memo.save()
@@ -193,8 +200,16 @@ def _run_stage(
         while True:
             specs = plan.send(results) if results is not None else next(plan)
             results = _run_step(
-                stage, specs, stage_params, ctx, executor, cache, rec, produced,
-                execute=execute, force=force,
+                stage,
+                specs,
+                stage_params,
+                ctx,
+                executor,
+                cache,
+                rec,
+                produced,
+                execute=execute,
+                force=force,
             )
     except StopIteration as stop:
         output = stop.value
@@ -252,11 +267,9 @@ def _run_step(
     try:
         if todo:
             sub = [specs[i] for i in todo]
-            for j, (sums, payload) in executor.run(sub, [keys[i] for i in todo],
-                                                   str(ctx.out_dir)):
+            for j, (sums, payload) in executor.run(sub, [keys[i] for i in todo], str(ctx.out_dir)):
                 i = todo[j]
-                result = TaskResult(name=specs[i].name, outputs=sums, payload=payload,
-                                    cached=False)
+                result = TaskResult(name=specs[i].name, outputs=sums, payload=payload, cached=False)
                 cache.store(stage.name, specs[i].name, keys[i], result)
                 results[i] = result
                 rec.tasks_executed += 1

@@ -135,9 +135,7 @@ def _intersect(a: BBox, b: BBox) -> BBox | None:
 
 
 def _extent(workflow: Workflow, infos: list[RasterInfo], crs_wkt: str) -> BBox:
-    boxes = {
-        i.role: transform_bounds(i.crs_wkt, crs_wkt, *i.bounds, densify_pts=21) for i in infos
-    }
+    boxes = {i.role: transform_bounds(i.crs_wkt, crs_wkt, *i.bounds, densify_pts=21) for i in infos}
     roles = list(boxes)
     for i, a in enumerate(roles):
         for b in roles[i + 1 :]:
@@ -150,8 +148,10 @@ def _extent(workflow: Workflow, infos: list[RasterInfo], crs_wkt: str) -> BBox:
     values = list(boxes.values())
     if workflow.grid.extent == "union":
         return (
-            min(v[0] for v in values), min(v[1] for v in values),
-            max(v[2] for v in values), max(v[3] for v in values),
+            min(v[0] for v in values),
+            min(v[1] for v in values),
+            max(v[2] for v in values),
+            max(v[3] for v in values),
         )
     box = values[0]
     for v in values[1:]:
@@ -183,8 +183,9 @@ def prepare_survey(workflow: Workflow) -> Survey:
     others = {}
     if inputs.records is not None:
         if not inputs.records.exists():
-            raise InputIOError("records file not found", path=inputs.records,
-                               field="inputs.records")
+            raise InputIOError(
+                "records file not found", path=inputs.records, field="inputs.records"
+            )
         others["records"] = inputs.records
     crs = _working_crs(workflow, infos)
     if not crs.is_projected:
@@ -209,16 +210,19 @@ def _imagery_resampling(name: str, src_res: float, dst_res: float) -> Resampling
 def _warp_elevation(
     source: Mapping[str, Any], grid: WorkingGrid, window: Window, resampling: str
 ) -> np.ma.MaskedArray:
-    with rasterio.open(source["path"]) as src, WarpedVRT(
-        src,
-        crs=grid.crs,
-        transform=grid.transform,
-        width=grid.width,
-        height=grid.height,
-        resampling=Resampling[resampling],
-        src_nodata=src.nodata,
-        nodata=ELEVATION_NODATA if src.nodata is None else src.nodata,
-    ) as vrt:
+    with (
+        rasterio.open(source["path"]) as src,
+        WarpedVRT(
+            src,
+            crs=grid.crs,
+            transform=grid.transform,
+            width=grid.width,
+            height=grid.height,
+            resampling=Resampling[resampling],
+            src_nodata=src.nodata,
+            nodata=ELEVATION_NODATA if src.nodata is None else src.nodata,
+        ) as vrt,
+    ):
         data = vrt.read(1, window=window, masked=True).astype("float64")
     data = data * source["band_scale"] + source["band_offset"]
     return (data * source["scale_to_m"]).astype("float32")
@@ -230,7 +234,11 @@ def _warp_imagery(
     with rasterio.open(source["path"]) as src:
         method = _imagery_resampling(resampling, min(source["resolution"]), grid.resolution_m)
         with WarpedVRT(
-            src, crs=grid.crs, transform=grid.transform, width=grid.width, height=grid.height,
+            src,
+            crs=grid.crs,
+            transform=grid.transform,
+            width=grid.width,
+            height=grid.height,
             resampling=method,
         ) as vrt:
             rgb = vrt.read(list(source["rgb_bands"]), window=window)
@@ -267,15 +275,26 @@ def ingest_chunk(
             for layer, arr in (("dsm", dsm), ("dtm", dtm), ("ndsm", ndsm)):
                 filled = np.ma.filled(arr, ELEVATION_NODATA).astype("float32")[None]
                 counts[layer] = int(np.count_nonzero(~np.ma.getmaskarray(arr)))
-                write_geotiff(Path(outputs[layer]), filled, crs_wkt=wg.crs, transform=transform,
-                              nodata=ELEVATION_NODATA, compression=compression)
+                write_geotiff(
+                    Path(outputs[layer]),
+                    filled,
+                    crs_wkt=wg.crs,
+                    transform=transform,
+                    nodata=ELEVATION_NODATA,
+                    compression=compression,
+                )
             if "orthophoto" in sources:
-                rgba = _warp_imagery(sources["orthophoto"], wg, win,
-                                     params["imagery_resampling"])
+                rgba = _warp_imagery(sources["orthophoto"], wg, win, params["imagery_resampling"])
                 counts["ortho"] = int(np.count_nonzero(rgba[3]))
-                write_geotiff(Path(outputs["ortho"]), rgba, crs_wkt=wg.crs,
-                              transform=transform, nodata=None, compression=compression,
-                              alpha=True)
+                write_geotiff(
+                    Path(outputs["ortho"]),
+                    rgba,
+                    crs_wkt=wg.crs,
+                    transform=transform,
+                    nodata=None,
+                    compression=compression,
+                    alpha=True,
+                )
     except rasterio.errors.RasterioIOError as exc:
         raise InputIOError(f"read failed while warping window {window} (GDAL: {exc})") from None
     return {"valid_px": counts}
@@ -355,36 +374,55 @@ class IngestStage:
 
         specs = []
         for c in chunks:
-            win = (int(c.core.col_off), int(c.core.row_off), int(c.core.width),
-                   int(c.core.height))
+            win = (int(c.core.col_off), int(c.core.row_off), int(c.core.width), int(c.core.height))
             outs = {layer: str(ctx.out_dir / rel(layer, c.id)) for layer in layers}
-            specs.append(TaskSpec(
-                name=f"chunk-{c.id}",
-                func=ingest_chunk,
-                kwargs={"sources": sources, "grid": grid_doc, "window": win,
-                        "outputs": outs, "params": params},
-                outputs=tuple(rel(layer, c.id) for layer in layers),
-                inputs=source_paths,
-                params={"grid": grid_doc, "window": win, "sources": sources},
-            ))
+            specs.append(
+                TaskSpec(
+                    name=f"chunk-{c.id}",
+                    func=ingest_chunk,
+                    kwargs={
+                        "sources": sources,
+                        "grid": grid_doc,
+                        "window": win,
+                        "outputs": outs,
+                        "params": params,
+                    },
+                    outputs=tuple(rel(layer, c.id) for layer in layers),
+                    inputs=source_paths,
+                    params={"grid": grid_doc, "window": win, "sources": sources},
+                )
+            )
         yield specs
 
         mosaics = []
         for layer in layers:
             parts = [
-                (str(ctx.out_dir / rel(layer, c.id)),
-                 (int(c.core.col_off), int(c.core.row_off), int(c.core.width),
-                  int(c.core.height)))
+                (
+                    str(ctx.out_dir / rel(layer, c.id)),
+                    (
+                        int(c.core.col_off),
+                        int(c.core.row_off),
+                        int(c.core.width),
+                        int(c.core.height),
+                    ),
+                )
                 for c in chunks
             ]
-            mosaics.append(TaskSpec(
-                name=f"cog-{layer}",
-                func=ingest_mosaic,
-                kwargs={"layer": layer, "chunks": parts, "grid": grid_doc,
-                        "out_path": str(ctx.out_dir / LAYERS[layer][0]), "params": params},
-                outputs=(LAYERS[layer][0],),
-                inputs=tuple(Path(p) for p, _ in parts),
-                params={"grid": grid_doc, "windows": [w for _, w in parts]},
-            ))
+            mosaics.append(
+                TaskSpec(
+                    name=f"cog-{layer}",
+                    func=ingest_mosaic,
+                    kwargs={
+                        "layer": layer,
+                        "chunks": parts,
+                        "grid": grid_doc,
+                        "out_path": str(ctx.out_dir / LAYERS[layer][0]),
+                        "params": params,
+                    },
+                    outputs=(LAYERS[layer][0],),
+                    inputs=tuple(Path(p) for p, _ in parts),
+                    params={"grid": grid_doc, "windows": [w for _, w in parts]},
+                )
+            )
         yield mosaics
         return StageOutput(artifacts={layer: LAYERS[layer][0] for layer in layers})

@@ -72,8 +72,12 @@ class TileStage:
             TaskSpec(
                 name="tile-index",
                 func=write_tile_index,
-                kwargs={"grid": grid.to_dict(), "tile_size_m": tiling.tile_size_m,
-                        "overlap_m": tiling.overlap_m, "out_path": str(ctx.out_dir / TILES_PATH)},
+                kwargs={
+                    "grid": grid.to_dict(),
+                    "tile_size_m": tiling.tile_size_m,
+                    "overlap_m": tiling.overlap_m,
+                    "out_path": str(ctx.out_dir / TILES_PATH),
+                },
                 outputs=(TILES_PATH,),
                 params={"grid": grid.to_dict()},
             )
