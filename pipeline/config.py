@@ -6,6 +6,8 @@ Unknown keys and wrong types are rejected with the file, the key path and what w
 
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -24,14 +26,33 @@ from pipeline.errors import WorkflowError
 from pipeline.types import VerticalUnit
 
 
+_ENV_REF = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::-(?P<default>[^}]*))?\}")
+
+
+def _expand_env(text: str) -> str:
+    """Expand ``${VAR}`` and ``${VAR:-default}`` (so shared data paths can be overridden)."""
+
+    def sub(m: re.Match[str]) -> str:
+        value = os.environ.get(m["name"])
+        if value:
+            return value
+        if m["default"] is not None:
+            return m["default"]
+        raise ValueError(f"environment variable {m['name']} is not set and has no default")
+
+    return _ENV_REF.sub(sub, text)
+
+
 def _resolve(path: Path, info: ValidationInfo) -> Path:
+    path = Path(_expand_env(str(path)))
     base = (info.context or {}).get("base_dir")
     if base is not None and not path.is_absolute():
         return (Path(base) / path).resolve()
     return path
 
 
-#: A filesystem path; relative paths resolve against the workflow file's folder.
+#: A filesystem path; ``${VAR:-default}`` is expanded from the environment, then relative paths
+#: resolve against the workflow file's folder.
 WorkflowPath = Annotated[Path, AfterValidator(_resolve)]
 
 

@@ -74,11 +74,12 @@ class WorkingGrid:
         left, bottom, right, top = bounds
         ox, oy = origin_m
         r = resolution_m
-        # Snap outwards; the small epsilon keeps exact multiples from growing a spurious column.
-        x0 = ox + math.floor((left - ox) / r + 1e-9) * r
-        x1 = ox + math.ceil((right - ox) / r - 1e-9) * r
-        y0 = oy + math.floor((bottom - oy) / r + 1e-9) * r
-        y1 = oy + math.ceil((top - oy) / r - 1e-9) * r
+        # Snap outwards; the tolerance (1e-6 px) keeps bounds that are multiples up to float error
+        # (e.g. 6277600.2 / 0.2) from growing a spurious row or column.
+        x0 = ox + math.floor((left - ox) / r + 1e-6) * r
+        x1 = ox + math.ceil((right - ox) / r - 1e-6) * r
+        y0 = oy + math.floor((bottom - oy) / r + 1e-6) * r
+        y1 = oy + math.ceil((top - oy) / r - 1e-6) * r
         width = max(1, round((x1 - x0) / r))
         height = max(1, round((y1 - y0) / r))
         return cls(crs=crs, transform=Affine(r, 0.0, x0, 0.0, -r, y1), width=width, height=height)

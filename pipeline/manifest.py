@@ -47,6 +47,9 @@ class RasterInputInfo(_Model):
 
     role: str
     crs: str = Field(description="CRS name or EPSG code as read.")
+    crs_normalised: bool = Field(
+        False, description="The file's non-authority WKT was recognised as this EPSG CRS."
+    )
     width: int
     height: int
     resolution: tuple[float, float] = Field(description="Pixel size in the raster's CRS units.")

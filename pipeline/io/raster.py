@@ -6,6 +6,7 @@ subclass naming the file and what was expected, never a GDAL traceback.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -45,6 +46,7 @@ class RasterInfo:
     path: Path
     crs_wkt: str
     crs_name: str
+    crs_normalised: bool
     is_projected: bool
     bounds: BBox
     width: int
@@ -89,6 +91,49 @@ def _preview(src: rasterio.DatasetReader, path: Path, bands: list[int]) -> np.ma
     return data
 
 
+_EPSG_NAME = re.compile(r"EPSG[:\s]*(\d{4,6})", re.IGNORECASE)
+
+
+def _same_projection(a: ProjCRS, b: ProjCRS) -> bool:
+    """Same projection method, parameters, linear unit and ellipsoid size (within 1 mm)."""
+    ca, cb = a.coordinate_operation, b.coordinate_operation
+    if ca is None or cb is None or ca.method_name != cb.method_name:
+        return False
+    pa = {p.name: p.value for p in ca.params}
+    pb = {p.name: p.value for p in cb.params}
+    if pa.keys() != pb.keys() or any(abs(pa[k] - pb[k]) > 1e-9 for k in pa):
+        return False
+    ea, eb = a.ellipsoid, b.ellipsoid
+    return (
+        ea is not None
+        and eb is not None
+        and abs(ea.semi_major_metre - eb.semi_major_metre) < 1e-3
+        and abs(ea.semi_minor_metre - eb.semi_minor_metre) < 1e-3
+        and a.axis_info[0].unit_name == b.axis_info[0].unit_name
+    )
+
+
+def normalise_crs(crs: ProjCRS) -> ProjCRS:
+    """The EPSG CRS a non-authority WKT is equivalent to, else ``crs`` itself.
+
+    Real files carry WKT such as ``PROJCS["EPSG:2154", GEOGCS["unknown", ...]]``: Lambert-93's
+    parameters on an unnamed datum. PROJ finds no EPSG match, and treating it as a different
+    datum would shift it by millimetres and resample it. When the WKT names an EPSG code (or
+    PROJ matches one) whose projection, parameters, unit and ellipsoid agree, use that code.
+    """
+    if crs.to_epsg(min_confidence=70) is not None:
+        return crs
+    m = _EPSG_NAME.search(crs.name or "")
+    if m and crs.is_projected:
+        try:
+            candidate = ProjCRS.from_epsg(int(m.group(1)))
+        except Exception:  # not an EPSG code PROJ knows
+            return crs
+        if candidate.is_projected and _same_projection(crs, candidate):
+            return candidate
+    return crs
+
+
 def _crs_of(src: rasterio.DatasetReader, path: Path, role: str) -> ProjCRS:
     if src.crs is None:
         raise CRSError(
@@ -97,7 +142,7 @@ def _crs_of(src: rasterio.DatasetReader, path: Path, role: str) -> ProjCRS:
             path=path,
         )
     try:
-        return ProjCRS.from_wkt(src.crs.to_wkt())
+        return normalise_crs(ProjCRS.from_wkt(src.crs.to_wkt()))
     except Exception as exc:  # pyproj raises its own CRSError
         raise CRSError(f"CRS not understood by PROJ ({exc})", path=path) from None
 
@@ -156,8 +201,9 @@ def inspect_raster(
         common = dict(
             role=role,
             path=path,
-            crs_wkt=src.crs.to_wkt(),
-            crs_name=src.crs.to_string() if src.crs.to_epsg() else crs.name,
+            crs_wkt=crs.to_wkt(),
+            crs_name=f"EPSG:{crs.to_epsg()}" if crs.to_epsg() else crs.name,
+            crs_normalised=crs.to_wkt() != ProjCRS.from_wkt(src.crs.to_wkt()).to_wkt(),
             is_projected=crs.is_projected
             or bool(crs.sub_crs_list and crs.sub_crs_list[0].is_projected),
             bounds=tuple(src.bounds),

@@ -71,6 +71,7 @@ class Survey:
             RasterInputInfo(
                 role=info.role,
                 crs=info.crs_name,
+                crs_normalised=info.crs_normalised,
                 width=info.width,
                 height=info.height,
                 resolution=info.resolution,
@@ -214,6 +215,7 @@ def _warp_elevation(
         rasterio.open(source["path"]) as src,
         WarpedVRT(
             src,
+            src_crs=source["crs_wkt"],
             crs=grid.crs,
             transform=grid.transform,
             width=grid.width,
@@ -235,6 +237,7 @@ def _warp_imagery(
         method = _imagery_resampling(resampling, min(source["resolution"]), grid.resolution_m)
         with WarpedVRT(
             src,
+            src_crs=source["crs_wkt"],
             crs=grid.crs,
             transform=grid.transform,
             width=grid.width,
@@ -336,6 +339,7 @@ def _source_doc(info: RasterInfo) -> dict[str, Any]:
         scale, offset = float(src.scales[0]), float(src.offsets[0])
     return {
         "path": str(info.path),
+        "crs_wkt": info.crs_wkt,  # normalised: an equivalent EPSG CRS is not reprojected
         "scale_to_m": info.scale_to_m,
         "band_scale": scale,
         "band_offset": offset,

@@ -1,0 +1,15 @@
+# Montpellier (France), IGN tile 77055_627760: the real BD ORTHO image at 0.2 m (a non-authority
+# WKT equivalent to Lambert-93, nodata 255) with IGN's own 0.5 m DSM and DTM (EPSG:2154, IGN69).
+# Data: ../shared/data/montpellier (IGNF, MIT / Etalab 2.0); override with TWIN_SHARED_DATA.
+name: montpellier-rasters
+inputs:
+  orthophoto: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_rgb_77055_627760_20cm.tif
+  dsm: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/reference/dsm_77055_627760_50cm.tif
+  dtm: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/reference/dtm_77055_627760_50cm.tif
+crs: EPSG:2154
+grid:
+  resolution_m: 0.2
+tiling:
+  tile_size_m: 25.0
+  overlap_m: 4.0
+output: ../out/montpellier-rasters
