@@ -25,7 +25,6 @@ from pydantic import (
 from pipeline.errors import WorkflowError
 from pipeline.types import VerticalUnit
 
-
 _ENV_REF = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::-(?P<default>[^}]*))?\}")
 
 
