@@ -27,6 +27,7 @@ def write_geotiff(
     transform: Affine,
     nodata: float | None,
     compression: str = "deflate",
+    compression_level: int | None = None,
     alpha: bool = False,
 ) -> None:
     """Write a (bands, rows, cols) array as a tiled GeoTIFF, atomically."""
@@ -45,6 +46,8 @@ def write_geotiff(
         blockxsize=256,
         blockysize=256,
     )
+    if compression_level is not None:
+        profile[f"{compression}_level"] = compression_level
     if alpha:
         profile["photometric"] = "RGB"
         profile["alpha"] = "YES"

@@ -40,6 +40,9 @@ from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 from pipeline.types import BBox
 
+#: Chunk files are read once, by the COG step: compress them fast (zstd level 1).
+INTERMEDIATE: dict[str, Any] = {"compression": "zstd", "compression_level": 1}
+
 #: Output layers: role -> (file under OUT, bands, dtype, nodata).
 LAYERS: dict[str, tuple[str, int, str, float | None]] = {
     "ortho": ("rasters/ortho.tif", 4, "uint8", None),
@@ -268,7 +271,6 @@ def ingest_chunk(
     wg = WorkingGrid.from_dict(dict(grid))
     win = Window(*window)
     transform = window_transform(win, wg.transform)
-    compression = params["compression"]
     counts: dict[str, int] = {}
     try:
         with rasterio.Env(**GDAL_ENV):
@@ -284,7 +286,7 @@ def ingest_chunk(
                     crs_wkt=wg.crs,
                     transform=transform,
                     nodata=ELEVATION_NODATA,
-                    compression=compression,
+                    **INTERMEDIATE,
                 )
             if "orthophoto" in sources:
                 rgba = _warp_imagery(sources["orthophoto"], wg, win, params["imagery_resampling"])
@@ -295,7 +297,7 @@ def ingest_chunk(
                     crs_wkt=wg.crs,
                     transform=transform,
                     nodata=None,
-                    compression=compression,
+                    **INTERMEDIATE,
                     alpha=True,
                 )
     except rasterio.errors.RasterioIOError as exc:
