@@ -17,13 +17,14 @@ from rasterio.io import MemoryFile
 from rasterio.warp import reproject
 
 from pipeline.config import load_workflow
-from pipeline.stages.ingest import prepare_survey
+from pipeline.stages.survey import prepare_survey
 
 
 def _warp(path: Path, grid, bands: list[int], resampling: Resampling) -> np.ndarray:
     with rasterio.open(path) as src:
         data = src.read(bands)
-        out = np.full((len(bands), grid.height, grid.width), -9999, dtype=data.dtype)
+        fill = -9999 if data.dtype.kind == "f" else 0
+        out = np.full((len(bands), grid.height, grid.width), fill, dtype=data.dtype)
         reproject(
             data,
             out,

@@ -20,9 +20,11 @@ from pydantic import (
     ValidationError,
     ValidationInfo,
     field_validator,
+    model_validator,
 )
 
 from pipeline.errors import WorkflowError
+from pipeline.pointcloud.params import PointCloudParams
 from pipeline.types import VerticalUnit
 
 _ENV_REF = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::-(?P<default>[^}]*))?\}")
@@ -67,8 +69,19 @@ class Inputs(StrictModel):
     orthophoto: WorkflowPath | None = Field(
         None, description="Orthophoto GeoTIFF (RGB or RGBA, uint8 or uint16)."
     )
-    dsm: WorkflowPath = Field(description="Digital surface model GeoTIFF (float, elevations).")
-    dtm: WorkflowPath = Field(description="Digital terrain model GeoTIFF (float, elevations).")
+    dsm: WorkflowPath | None = Field(
+        None, description="Digital surface model GeoTIFF (float, elevations)."
+    )
+    dtm: WorkflowPath | None = Field(
+        None, description="Digital terrain model GeoTIFF (float, elevations)."
+    )
+    point_clouds: list[WorkflowPath] = Field(
+        default_factory=list,
+        description=(
+            "LAS/LAZ files, folders of them, or globs. They supply every layer no GeoTIFF "
+            "gives (DSM, DTM, orthophoto when coloured) and the class raster."
+        ),
+    )
     vertical_unit: VerticalUnit | None = Field(
         None,
         description=(
@@ -79,6 +92,12 @@ class Inputs(StrictModel):
     records: WorkflowPath | None = Field(
         None, description="Public building records (any OGR vector source), for `crosscheck`."
     )
+
+    @model_validator(mode="after")
+    def _elevations_given(self) -> Inputs:
+        if not self.point_clouds and (self.dsm is None or self.dtm is None):
+            raise ValueError("give both `dsm` and `dtm` GeoTIFFs, or `point_clouds` (LAS/LAZ)")
+        return self
 
 
 class GridConfig(StrictModel):
@@ -115,6 +134,10 @@ class IngestParams(StrictModel):
     )
     compression: Literal["deflate", "zstd", "lzw"] = "deflate"
     cog_blocksize_px: int = Field(512, ge=128, le=4096)
+    point_cloud: PointCloudParams = Field(
+        default_factory=PointCloudParams,
+        description="How LAS/LAZ inputs are rasterised (grid.resolution_m wins when set).",
+    )
 
 
 class StagesConfig(StrictModel):
@@ -164,7 +187,11 @@ def _format_errors(path: Path, exc: ValidationError) -> str:
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key (check spelling; see schemas/workflow.schema.json)"
-        elif "input" in err and err["type"] != "missing":
+        elif (
+            "input" in err
+            and err["type"] != "missing"
+            and not isinstance(err["input"], dict | list)
+        ):
             msg = f"{msg}, got {err['input']!r}"
         lines.append(f"{path}: {loc}: {msg}")
     return "\n".join(lines)

@@ -38,7 +38,10 @@ def test_missing_required_input_and_geographic_working_crs(tmp_path: Path) -> No
     p = _write(tmp_path, "inputs: {dsm: d.tif}\ncrs: EPSG:4326\n")
     with pytest.raises(WorkflowError) as err:
         load_workflow(p)
-    assert "inputs.dtm: Field required" in str(err.value)
+    assert (
+        f"{p}: inputs: Value error, give both `dsm` and `dtm` GeoTIFFs, or `point_clouds`"
+        in str(err.value)
+    )
     assert "crs: Value error, the working CRS must be projected" in str(err.value)
 
 

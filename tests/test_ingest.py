@@ -17,7 +17,7 @@ from pipeline.cli import main
 from pipeline.config import load_workflow
 from pipeline.errors import CRSError, InputDataError, InputIOError
 from pipeline.runner import RunOptions, run_workflow
-from pipeline.stages.ingest import prepare_survey
+from pipeline.stages.survey import prepare_survey
 
 OPTS = RunOptions(workers=1)
 
@@ -176,7 +176,7 @@ def test_rasters_that_do_not_overlap(tmp_path: Path, capsys: pytest.CaptureFixtu
         transform=Affine(0.5, 0, ORIGIN[0] + 5000, 0, -0.5, ORIGIN[1]),
     )
     err = _bad(tmp_path, capsys, wf)
-    assert "the orthophoto and dtm rasters do not overlap" in err
+    assert "the orthophoto and dtm inputs do not overlap" in err
 
 
 def test_dsm_in_feet_without_saying_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

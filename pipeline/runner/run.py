@@ -136,7 +136,7 @@ def _run_locked(
     out_dir: Path,
     manifest: Manifest,
 ) -> None:
-    from pipeline.stages.ingest import prepare_survey
+    from pipeline.stages.survey import prepare_survey
 
     # Everything that can be wrong with the inputs is found here, before any work.
     survey = prepare_survey(workflow)

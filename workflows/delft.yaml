@@ -1,0 +1,16 @@
+# Delft (the Netherlands): AHN3 airborne lidar (classified, no colour, no CRS in the files).
+# Data: ../shared/data/delft (tudelft3d/3dfier example data; AHN3 and BGT are Dutch open data);
+# override the folder with TWIN_SHARED_DATA.
+name: delft
+inputs:
+  point_clouds:
+    - ${TWIN_SHARED_DATA:-../../shared/data}/delft/ahn3_cropped_1.laz
+    - ${TWIN_SHARED_DATA:-../../shared/data}/delft/ahn3_cropped_2.laz
+  records: ${TWIN_SHARED_DATA:-../../shared/data}/delft/bgt_pand.sqlite
+crs: EPSG:7415            # RD New + NAP heights; the files state no CRS
+grid:
+  resolution_m: 0.5
+tiling:
+  tile_size_m: 100.0
+  overlap_m: 10.0
+output: ../out/delft

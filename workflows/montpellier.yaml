@@ -1,0 +1,18 @@
+# Montpellier (France), a real RGB + elevation survey: IGN's BD ORTHO image (0.2 m GeoTIFF,
+# non-authority WKT equivalent to Lambert-93, nodata 255) with IGN LiDAR HD tiles (LAZ,
+# classified, colour fields all zero) for the DSM and DTM. The grid is IGN's 0.5 m grid (cells
+# centred on multiples of 0.5 m), so our DSM/DTM compare cell by cell with reference/.
+# Data: ../shared/data/montpellier (IGNF, MIT / Etalab 2.0); override with TWIN_SHARED_DATA.
+name: montpellier
+inputs:
+  orthophoto: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_rgb_77055_627760_20cm.tif
+  point_clouds:
+    - ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/test_data_*_LA93_IGN69.laz
+crs: EPSG:2154+5720     # Lambert-93 + NGF-IGN69 heights
+grid:
+  resolution_m: 0.5
+  origin_m: [0.25, 0.25]
+tiling:
+  tile_size_m: 25.0
+  overlap_m: 4.0
+output: ../out/montpellier
