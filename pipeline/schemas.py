@@ -31,9 +31,21 @@ def _registry() -> dict[str, Callable[[], type[BaseModel]]]:
 
         return Manifest
 
+    def building_heights() -> type[BaseModel]:
+        from pipeline.heights import BuildingHeights
+
+        return BuildingHeights
+
+    def crosscheck_report() -> type[BaseModel]:
+        from pipeline.crosscheck import CrosscheckReport
+
+        return CrosscheckReport
+
     models: dict[str, Callable[[], type[BaseModel]]] = {
         "workflow.schema.json": workflow,
         "manifest.schema.json": manifest,
+        "building-heights.schema.json": building_heights,
+        "crosscheck-report.schema.json": crosscheck_report,
     }
     try:
         from pipeline.ar import models as ar_models

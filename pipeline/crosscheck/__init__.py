@@ -1,0 +1,26 @@
+"""Cross-check detected buildings against public building records.
+
+Public API: :func:`read_records`, :func:`crosscheck`, :func:`write_report`, the parameter
+models :class:`CrosscheckParams` / :class:`RecordsMapping`, and the report model
+:class:`CrosscheckReport` (``reports/crosscheck.json``). See docs/crosscheck.md.
+"""
+
+from pipeline.crosscheck.api import CrosscheckResult, RecordsOutsideSurveyError, crosscheck
+from pipeline.crosscheck.coverage import coverage_from_raster
+from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
+from pipeline.crosscheck.records import RecordSet, RecordsFormatError, read_records
+from pipeline.crosscheck.report import CrosscheckReport, write_report
+
+__all__ = [
+    "CrosscheckParams",
+    "CrosscheckReport",
+    "CrosscheckResult",
+    "RecordSet",
+    "RecordsFormatError",
+    "RecordsMapping",
+    "RecordsOutsideSurveyError",
+    "coverage_from_raster",
+    "crosscheck",
+    "read_records",
+    "write_report",
+]

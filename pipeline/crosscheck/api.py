@@ -1,0 +1,324 @@
+"""The cross-check: drift, matching, classes and heights of detections against records."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import geopandas as gpd
+import numpy as np
+import pandas as pd
+import shapely
+from pyproj import CRS
+
+from pipeline.crosscheck.classify import classify
+from pipeline.crosscheck.coverage import coverage_from_raster, covered_ratio
+from pipeline.crosscheck.drift import estimate_drift
+from pipeline.crosscheck.heights import compare_heights, height_tolerance, weighted_mean_by
+from pipeline.crosscheck.matching import overlaps
+from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
+from pipeline.crosscheck.records import RecordSet
+from pipeline.crosscheck.report import (
+    DETECTION_CLASSES,
+    RECORD_CLASSES,
+    ClassIds,
+    CrosscheckReport,
+    DetectionCounts,
+    HeightSummary,
+    RecordCounts,
+)
+from pipeline.errors import CRSError, InputDataError
+
+Coverage = shapely.Geometry | str | Path | None
+
+
+class RecordsOutsideSurveyError(InputDataError):
+    """No record touches the survey: usually the wrong records file or a CRS mix-up."""
+
+
+@dataclass
+class CrosscheckResult:
+    """Output of :func:`crosscheck`.
+
+    Attributes
+    ----------
+    buildings:
+        The detections with ``match``, ``record_id``, ``record_ids``, ``iou``,
+        ``record_height``, ``height_delta``, ``height_mismatch``, ``offset_e``, ``offset_n``.
+    records:
+        The records (working CRS, as read: drift not removed) with ``status``,
+        ``detection_id``, ``iou``, ``measured_height``, ``height_delta``, ``height_mismatch``,
+        ``offset_e``, ``offset_n``, ``covered_ratio``.
+    report:
+        The ``reports/crosscheck.json`` model.
+    """
+
+    buildings: gpd.GeoDataFrame
+    records: gpd.GeoDataFrame
+    report: CrosscheckReport
+
+
+def _detection_arrays(detections: gpd.GeoDataFrame, warnings: list[str]) -> tuple:
+    crs = detections.crs
+    if crs is None:
+        raise CRSError("detections have no CRS", field="detections.crs")
+    crs = CRS.from_user_input(crs)
+    if not crs.is_projected or crs.axis_info[0].unit_name not in ("metre", "meter"):
+        raise CRSError(
+            f"detections must be in a projected metric CRS, got {crs.to_string()}",
+            field="detections.crs",
+        )
+    if "id" in detections.columns:
+        ids = detections["id"].astype(str).to_numpy()
+    else:
+        warnings.append("detections have no 'id' column: using the row number")
+        ids = np.arange(len(detections)).astype(str)
+    if len(set(ids)) != len(ids):
+        raise InputDataError("detection ids are not unique", field="detections.id")
+    geoms = np.asarray(detections.geometry.to_numpy(), dtype=object)
+    geoms = np.where(shapely.is_missing(geoms), shapely.Polygon(), geoms)
+    invalid = ~shapely.is_valid(geoms)
+    if invalid.any():
+        geoms[invalid] = shapely.make_valid(
+            geoms[invalid], method="structure", keep_collapsed=False
+        )
+        warnings.append(f"{int(invalid.sum())} invalid detection footprints repaired")
+    if "height" in detections.columns:
+        height = pd.to_numeric(detections["height"], errors="coerce").to_numpy(float)
+    else:
+        warnings.append("detections have no 'height' column: heights not compared")
+        height = np.full(len(detections), np.nan)
+    return crs, ids, geoms, height
+
+
+def _coverage_polygon(
+    coverage: Coverage, crs: CRS, params: CrosscheckParams
+) -> tuple[shapely.Geometry | None, str]:
+    if coverage is None:
+        return None, "none"
+    if isinstance(coverage, str | Path):
+        poly = coverage_from_raster(coverage, crs.to_wkt(), simplify_m=params.coverage_simplify_m)
+        return poly, str(coverage)
+    return coverage, "polygon"
+
+
+def crosscheck(
+    detections: gpd.GeoDataFrame,
+    records: RecordSet | gpd.GeoDataFrame,
+    *,
+    coverage: Coverage = None,
+    params: CrosscheckParams | None = None,
+    mapping: RecordsMapping | None = None,
+) -> CrosscheckResult:
+    """Cross-check detected buildings against public records.
+
+    Parameters
+    ----------
+    detections:
+        Footprints in the working CRS (projected, metres), string ``id`` and optional float
+        ``height`` (m above ground, may be null).
+    records:
+        From :func:`pipeline.crosscheck.read_records` (or a GeoDataFrame with ``record_id``
+        and optional ``record_height``, ``height_source``, ``levels``); reprojected to the
+        detections' CRS if needed.
+    coverage:
+        Valid DSM area: a polygon in the working CRS, a raster path (its valid-pixel mask),
+        or None (every record is judged).
+    params:
+        Thresholds (defaults: :class:`CrosscheckParams`).
+    mapping:
+        The records mapping, only echoed in the report.
+
+    Raises
+    ------
+    RecordsOutsideSurveyError
+        Records exist but none touches the coverage (unless ``fail_if_no_overlap=False``).
+    CRSError, InputDataError
+        Detections without a metric CRS or with repeated ids.
+    """
+    params = params or CrosscheckParams()
+    warnings: list[str] = []
+    crs, det_ids, det_geoms, det_height = _detection_arrays(detections, warnings)
+    summary = records.summary if isinstance(records, RecordSet) else None
+    rec_frame = records.frame if isinstance(records, RecordSet) else records
+    if isinstance(records, RecordSet):
+        warnings.extend(records.notes)
+    if rec_frame.crs is None or CRS.from_user_input(rec_frame.crs) != crs:
+        if rec_frame.crs is None:
+            raise CRSError("records have no CRS", field="records.crs")
+        rec_frame = rec_frame.to_crs(crs)
+    rec_frame = rec_frame.reset_index(drop=True)
+    rec_ids = rec_frame["record_id"].astype(str).to_numpy()
+    rec_geoms = np.asarray(rec_frame.geometry.to_numpy(), dtype=object)
+    rec_height = _column(rec_frame, "record_height")
+    levels = _column(rec_frame, "levels")
+    if "height_source" in rec_frame.columns:
+        from_levels = (rec_frame["height_source"].astype("string") == "levels").fillna(False)
+        from_levels = from_levels.to_numpy(bool)
+    else:
+        from_levels = np.zeros(len(rec_frame), bool)
+
+    cov_poly, cov_label = _coverage_polygon(coverage, crs, params)
+    _check_overlap(rec_geoms, det_geoms, cov_poly, params, warnings, summary)
+
+    drift = estimate_drift(det_geoms, rec_geoms, params)
+    shift = np.array(drift.shift_m) if (params.apply_drift and drift.estimate.estimated) else 0.0
+    rec_work = shapely.transform(rec_geoms, lambda xy: xy - shift)
+    ov = overlaps(det_geoms, rec_work)
+    covered = covered_ratio(rec_work, cov_poly)
+    cls = classify(det_geoms, rec_work, ov, covered, params)
+
+    # --- heights ----------------------------------------------------------------------
+    n_det, n_rec = len(det_geoms), len(rec_geoms)
+    rec_tol = height_tolerance(rec_height, levels, from_levels, params)
+    dp, rp = cls.det_partner, cls.rec_partner
+    det_rec_h = _take(rec_height, dp, np.nan)
+    merged = cls.det_class == "merged"
+    if merged.any():
+        # a merged detection is compared with the records' area-weighted height
+        w_h = weighted_mean_by(cls.link_det, rec_height[cls.link_rec], cls.link_inter_m2, n_det)
+        det_rec_h = np.where(merged, w_h, det_rec_h)
+    det_tol = _take(rec_tol, dp, np.inf)
+    det_tol = np.where(
+        merged,
+        np.maximum(params.height_tolerance_m, params.height_tolerance_ratio * det_rec_h),
+        det_tol,
+    )
+    det_delta, det_mismatch = compare_heights(det_height, det_rec_h, det_tol)
+
+    measured = _take(det_height, rp, np.nan)
+    split = cls.rec_class == "split"
+    if split.any():
+        # a split record is compared with its detections' area-weighted height
+        w_m = weighted_mean_by(cls.link_rec, det_height[cls.link_det], cls.link_inter_m2, n_rec)
+        measured = np.where(split, w_m, measured)
+    rec_delta, rec_mismatch = compare_heights(measured, rec_height, rec_tol)
+
+    # --- outputs ----------------------------------------------------------------------
+    buildings = detections.copy()
+    buildings["match"] = cls.det_class.astype(str)
+    buildings["record_id"] = pd.array(_take(rec_ids, dp, None), dtype="string")
+    buildings["record_ids"] = _joined(cls.link_det, rec_ids[cls.link_rec], n_det)
+    buildings["iou"] = cls.det_iou
+    buildings["record_height"] = det_rec_h
+    buildings["height_delta"] = det_delta
+    buildings["height_mismatch"] = det_mismatch
+    buildings["offset_e"] = cls.det_offset_e
+    buildings["offset_n"] = cls.det_offset_n
+
+    out_records = rec_frame.copy()
+    out_records["status"] = cls.rec_class.astype(str)
+    out_records["detection_id"] = pd.array(_take(det_ids, rp, None), dtype="string")
+    out_records["detection_ids"] = _joined(cls.link_rec, det_ids[cls.link_det], n_rec)
+    out_records["iou"] = cls.rec_iou
+    out_records["measured_height"] = measured
+    out_records["height_delta"] = rec_delta
+    out_records["height_mismatch"] = rec_mismatch
+    out_records["offset_e"] = cls.rec_offset_e
+    out_records["offset_n"] = cls.rec_offset_n
+    out_records["covered_ratio"] = covered
+
+    paired = rp >= 0
+    known = np.isfinite(rec_delta)
+    heights = HeightSummary(
+        compared=int(known.sum()),
+        mismatched=int(rec_mismatch.sum()),
+        median_delta_m=_median(rec_delta[known]),
+        median_abs_delta_m=_median(np.abs(rec_delta[known])),
+        no_record_height=int((paired & ~np.isfinite(rec_height)).sum()),
+        no_measured_height=int((paired & ~np.isfinite(measured)).sum()),
+    )
+    det_lists = {c: sorted(det_ids[cls.det_class == c].tolist()) for c in DETECTION_CLASSES}
+    rec_lists = {c: sorted(rec_ids[cls.rec_class == c].tolist()) for c in RECORD_CLASSES}
+    report = CrosscheckReport(
+        working_crs=crs.to_string(),
+        detections=n_det,
+        records_total=n_rec,
+        detection_counts=DetectionCounts(**{c: len(v) for c, v in det_lists.items()}),
+        record_counts=RecordCounts(**{c: len(v) for c, v in rec_lists.items()}),
+        drift=drift.estimate,
+        heights=heights,
+        ids=ClassIds(
+            detections=det_lists,
+            records=rec_lists,
+            height_mismatch_detections=sorted(det_ids[det_mismatch].tolist()),
+            height_mismatch_records=sorted(rec_ids[rec_mismatch].tolist()),
+        ),
+        records_input=summary,
+        coverage=cov_label,
+        params=params,
+        mapping=mapping,
+        warnings=warnings,
+    )
+    return CrosscheckResult(buildings=buildings, records=out_records, report=report)
+
+
+def _take(values: np.ndarray, idx: np.ndarray, fill: object) -> np.ndarray:
+    """``values[idx]`` where ``idx >= 0``, else ``fill`` (also when ``values`` is empty)."""
+    out = np.full(len(idx), fill, dtype=values.dtype if fill is not None else object)
+    ok = idx >= 0
+    out[ok] = values[idx[ok]]
+    return out
+
+
+def _column(frame: pd.DataFrame, name: str) -> np.ndarray:
+    if name not in frame.columns:
+        return np.full(len(frame), np.nan)
+    return pd.to_numeric(frame[name], errors="coerce").to_numpy(float)
+
+
+def _median(values: np.ndarray) -> float | None:
+    return float(np.median(values)) if len(values) else None
+
+
+def _joined(own: np.ndarray, labels: np.ndarray, n: int) -> pd.Series:
+    """Per footprint, its linked partners' ids sorted and joined by ';' (None: no link)."""
+    out = pd.Series(pd.array([None] * n, dtype="string"))
+    if len(own) == 0:
+        return out
+    labels = labels.astype(str)
+    order = np.lexsort((labels, own))
+    own, labels = own[order], labels[order]
+    start = np.ones(len(own), bool)
+    start[1:] = own[1:] != own[:-1]
+    rank = np.arange(len(own)) - np.maximum.accumulate(np.where(start, np.arange(len(own)), 0))
+    # loop over the position within a group (a handful), not over groups
+    for k in range(int(rank.max()) + 1):
+        at = rank == k
+        add = pd.array(labels[at], dtype="string")
+        if k == 0:
+            out.iloc[own[at]] = add
+        else:
+            out.iloc[own[at]] = out.iloc[own[at]].to_numpy() + ";" + add
+    return out
+
+
+def _check_overlap(
+    rec_geoms: np.ndarray,
+    det_geoms: np.ndarray,
+    coverage: shapely.Geometry | None,
+    params: CrosscheckParams,
+    warnings: list[str],
+    summary: object | None,
+) -> None:
+    """Refuse (or warn) when records exist but none touches the survey."""
+    if len(rec_geoms) == 0:
+        warnings.append("no records: every detection is 'new'")
+        return
+    survey = coverage
+    if survey is None:
+        survey = shapely.box(*shapely.total_bounds(det_geoms)) if len(det_geoms) else None
+    if survey is None or survey.is_empty:
+        return
+    if shapely.intersects(survey, rec_geoms).any():
+        return
+    rb = np.round(shapely.total_bounds(rec_geoms), 1).tolist()
+    sb = np.round(shapely.bounds(survey), 1).tolist()
+    path = getattr(summary, "path", None)
+    msg = (
+        f"none of the {len(rec_geoms)} records lies in the survey: records span {rb}, the "
+        f"survey {sb} (working CRS, m). Wrong file, or a wrong/missing CRS in the records?"
+    )
+    if params.fail_if_no_overlap:
+        raise RecordsOutsideSurveyError(msg, path=path, field="records")
+    warnings.append(msg)

@@ -1,0 +1,178 @@
+"""Classify every detection and every record from their overlaps (vectorised).
+
+Classes (see docs/crosscheck.md):
+
+- ``merged``: a detection with >= 2 records each lying mostly (``contain_ratio``) inside it;
+  those records are ``merged`` too (several records covered by one detection).
+- ``split``: a record with >= 2 detections each lying mostly inside it; those detections are
+  ``split`` too (one record covered by several detections).
+- 1:1 pairs (mutual best IoU among what is left, over significant overlaps):
+  ``matched`` (IoU >= threshold, own displacement < ``offset_min_m``), ``offset`` (own
+  displacement >= ``offset_min_m`` and the outlines agree once shifted by it), or
+  ``changed`` (overlapping but the outlines disagree even once shifted).
+- ``new``: a detection left without a record; ``missing``: a record left without a
+  detection and inside coverage; ``out_of_coverage``: such a record mostly outside coverage.
+
+Inputs are in the working CRS (metres), records with the drift already removed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+
+from pipeline.crosscheck.drift import centroids, significant
+from pipeline.crosscheck.matching import Overlaps, mutual_best, pair_iou, translate_each
+from pipeline.crosscheck.params import CrosscheckParams
+
+
+@dataclass(frozen=True)
+class Classification:
+    """Per detection and per record: class, primary partner, IoU and own offset.
+
+    ``*_partner`` is the index of the partner with the largest intersection (-1: none);
+    ``pairs`` are the (det, rec, inter_m2) links that define the classes (all groups).
+    Offsets are record minus detection centroid, metres, NaN outside 1:1 pairs.
+    """
+
+    det_class: np.ndarray
+    det_partner: np.ndarray
+    det_iou: np.ndarray
+    rec_class: np.ndarray
+    rec_partner: np.ndarray
+    rec_iou: np.ndarray
+    det_offset_e: np.ndarray
+    det_offset_n: np.ndarray
+    rec_offset_e: np.ndarray
+    rec_offset_n: np.ndarray
+    link_det: np.ndarray
+    link_rec: np.ndarray
+    link_inter_m2: np.ndarray
+
+
+def _partner_by_largest(
+    own: np.ndarray, other: np.ndarray, inter: np.ndarray, n: int
+) -> np.ndarray:
+    out = np.full(n, -1, np.int64)
+    if len(own):
+        order = np.lexsort((-inter, own))
+        first = np.ones(len(order), bool)
+        first[1:] = own[order][1:] != own[order][:-1]
+        out[own[order][first]] = other[order][first]
+    return out
+
+
+def _group_iou(
+    own: np.ndarray, inter: np.ndarray, other_area: np.ndarray, own_area: np.ndarray, n: int
+) -> np.ndarray:
+    """IoU of a footprint with the union of its partners (partners assumed disjoint)."""
+    s_inter = np.bincount(own, weights=inter, minlength=n)
+    s_other = np.bincount(own, weights=other_area, minlength=n)
+    union = own_area + s_other - s_inter
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, s_inter / union, np.nan)
+
+
+def classify(
+    detections: np.ndarray,
+    records: np.ndarray,
+    ov: Overlaps,
+    covered: np.ndarray,
+    params: CrosscheckParams,
+) -> Classification:
+    """Classes of detections and records from their overlaps.
+
+    Parameters
+    ----------
+    detections, records:
+        Footprints in the working CRS (metres); records with the drift removed.
+    ov:
+        Their overlaps (:func:`pipeline.crosscheck.matching.overlaps`).
+    covered:
+        Share of each record inside the survey coverage, [0, 1].
+    params:
+        Thresholds.
+    """
+    n_det, n_rec = len(detections), len(records)
+    det_class = np.full(n_det, "new", dtype=object)
+    rec_class = np.full(n_rec, "missing", dtype=object)
+    sig = ov.subset(significant(ov, params.min_overlap_ratio))
+
+    # merged: records mostly inside one detection, >= 2 of them
+    rec_inside = sig.rec_ratio >= params.contain_ratio
+    merged_det = np.bincount(sig.det[rec_inside], minlength=n_det) >= 2
+    e_merged = rec_inside & merged_det[sig.det]
+    det_class[merged_det] = "merged"
+    rec_class[sig.rec[e_merged]] = "merged"
+    taken_d = merged_det.copy()
+    taken_r = np.zeros(n_rec, bool)
+    taken_r[sig.rec[e_merged]] = True
+
+    # split: detections mostly inside one record, >= 2 of them (among what is left)
+    det_inside = (sig.det_ratio >= params.contain_ratio) & ~taken_d[sig.det] & ~taken_r[sig.rec]
+    split_rec = np.bincount(sig.rec[det_inside], minlength=n_rec) >= 2
+    e_split = det_inside & split_rec[sig.rec]
+    rec_class[split_rec] = "split"
+    det_class[sig.det[e_split]] = "split"
+    taken_r |= split_rec
+    taken_d[sig.det[e_split]] = True
+
+    # 1:1: mutual best IoU among the rest
+    free = ~taken_d[sig.det] & ~taken_r[sig.rec]
+    rest = sig.subset(free)
+    one = rest.subset(mutual_best(rest.det, rest.rec, rest.iou, n_det, n_rec))
+    d_c = centroids(detections[one.det])
+    r_c = centroids(records[one.rec])
+    own = r_c - d_c
+    dist = np.hypot(own[:, 0], own[:, 1])
+    back = translate_each(records[one.rec], -own[:, 0], -own[:, 1])
+    iou_shifted = pair_iou(detections[one.det], back)
+    thr = params.iou_threshold
+    is_offset = (dist >= params.offset_min_m) & (iou_shifted >= thr) & (iou_shifted > one.iou)
+    is_matched = ~is_offset & (one.iou >= thr)
+    cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
+    det_class[one.det] = cls
+    rec_class[one.rec] = cls
+
+    # records left alone: judged only when mostly inside coverage
+    alone = rec_class == "missing"
+    rec_class[alone & (covered < params.min_coverage_ratio)] = "out_of_coverage"
+
+    # links that define the classes: group edges plus the 1:1 pairs
+    link = np.concatenate([np.flatnonzero(e_merged), np.flatnonzero(e_split)])
+    link_det = np.concatenate([sig.det[link], one.det])
+    link_rec = np.concatenate([sig.rec[link], one.rec])
+    link_inter = np.concatenate([sig.inter_m2[link], one.inter_m2])
+
+    det_partner = _partner_by_largest(link_det, link_rec, link_inter, n_det)
+    rec_partner = _partner_by_largest(link_rec, link_det, link_inter, n_rec)
+    a_det = shapely.area(detections)
+    a_rec = shapely.area(records)
+    det_iou = _group_iou(link_det, link_inter, a_rec[link_rec], a_det, n_det)
+    rec_iou = _group_iou(link_rec, link_inter, a_det[link_det], a_rec, n_rec)
+    det_iou[det_partner < 0] = np.nan
+    rec_iou[rec_partner < 0] = np.nan
+
+    offset_e = np.full(n_det, np.nan)
+    offset_n = np.full(n_det, np.nan)
+    offset_e[one.det], offset_n[one.det] = own[:, 0], own[:, 1]
+    rec_off_e = np.full(n_rec, np.nan)
+    rec_off_n = np.full(n_rec, np.nan)
+    rec_off_e[one.rec], rec_off_n[one.rec] = own[:, 0], own[:, 1]
+    return Classification(
+        det_class=det_class,
+        det_partner=det_partner,
+        det_iou=det_iou,
+        rec_class=rec_class,
+        rec_partner=rec_partner,
+        rec_iou=rec_iou,
+        det_offset_e=offset_e,
+        det_offset_n=offset_n,
+        rec_offset_e=rec_off_e,
+        rec_offset_n=rec_off_n,
+        link_det=link_det,
+        link_rec=link_rec,
+        link_inter_m2=link_inter,
+    )

@@ -1,0 +1,375 @@
+"""Public entry point: heights, ground levels, roof shapes and quality of buildings.
+
+``measure_buildings`` works on one in-memory window (a tile's padded window, or a whole small
+raster); every statistic comes from label rasters and one sort per raster (``zonal.py``);
+only the roof-plane fit loops over buildings.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Sequence
+
+import numpy as np
+import pandas as pd
+import shapely
+from affine import Affine
+
+from pipeline.constants import ELEVATION_NODATA
+from pipeline.heights.ground import erode_labels, ring_labels
+from pipeline.heights.params import HeightsParams
+from pipeline.heights.parts import roof_parts
+from pipeline.heights.quality import flag, height_uncertainty_m
+from pipeline.heights.roof import classify_roof, fit_planes
+from pipeline.heights.zonal import group_pixels, rasterize_labels, zonal_stats
+
+#: Output columns, in order (see ``BuildingHeights`` in ``models.py``).
+COLUMNS = (
+    "id", "ground_z", "ground_z_min", "ground_z_max",
+    "roof_z_p50", "roof_z_p70", "roof_z_p90", "roof_z_max", "roof_z_min",
+    "height", "eave_height", "ridge_height", "roof_type", "roof_planes", "roof_parts",
+    "valid_fraction", "ground_interpolated_fraction", "height_spread", "height_uncertainty_m",
+    "roof_pixel_count", "ground_pixel_count", "flags",
+)  # fmt: skip
+
+
+def _polygonal(geoms: np.ndarray) -> tuple[np.ndarray, list[list[dict[str, str]]]]:
+    """Valid polygonal geometries (invalid ones repaired) and the flags this raised."""
+    flags: list[list[dict[str, str]]] = [[] for _ in range(len(geoms))]
+    out = geoms.copy()
+    missing = shapely.is_missing(out)
+    out[missing] = shapely.Polygon()
+    invalid = np.flatnonzero(~shapely.is_valid(out))
+    for i in invalid:  # few; make_valid is per geometry anyway
+        reason = shapely.is_valid_reason(out[i])
+        fixed = shapely.make_valid(out[i])
+        polys = [p for p in shapely.get_parts(fixed) if p.geom_type in ("Polygon", "MultiPolygon")]
+        out[i] = shapely.union_all(polys) if polys else shapely.Polygon()
+        flags[i].append(flag("invalid_geometry", reason))
+    area = shapely.area(out)
+    for i in np.flatnonzero(~(area > 0)):
+        out[i] = shapely.Polygon()
+        flags[i].append(
+            flag(
+                "not_polygonal",
+                f"geometry type {geoms[i].geom_type}" if geoms[i] is not None else "missing",
+            )
+        )
+    return out, flags
+
+
+def _seed(building_id: str, seed: int) -> int:
+    # From the id, not the row: a building gets the same RANSAC draws in every tiling.
+    return (zlib.crc32(str(building_id).encode()) + 7919 * seed) % (2**31)
+
+
+def measure_buildings(
+    footprints: object,
+    dsm: np.ndarray,
+    dtm: np.ndarray,
+    transform: Affine,
+    *,
+    params: HeightsParams | None = None,
+    ids: Sequence[str] | None = None,
+    ground_interpolated: np.ndarray | None = None,
+    other_footprints: object | None = None,
+    nodata: float | None = ELEVATION_NODATA,
+) -> pd.DataFrame:
+    """Heights, ground, roof shape and quality of every footprint over one raster window.
+
+    Parameters
+    ----------
+    footprints:
+        GeoDataFrame with an ``id`` column (or a GeoSeries / array of shapely polygons, with
+        ``ids``), in the rasters' CRS (projected, metres). Polygons with holes and
+        MultiPolygons are fine; invalid ones are repaired and flagged.
+    dsm, dtm:
+        Surface and terrain elevations (metres, same vertical datum), same shape, north-up.
+    transform:
+        Affine pixel -> CRS transform of the window (``transform.a`` = pixel size, metres).
+    params:
+        :class:`HeightsParams` (defaults if None).
+    ids:
+        Building ids when ``footprints`` has no ``id`` column.
+    ground_interpolated:
+        Optional boolean raster, True where the DTM is interpolated (no ground observation).
+    other_footprints:
+        Footprints not measured here whose pixels must never count as ground (neighbours of
+        the tile's buildings that belong to another tile).
+    nodata:
+        Nodata value of ``dsm``/``dtm`` (NaN is always nodata).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per footprint, same order and ids, columns :data:`COLUMNS`; elevations
+        (``*_z*``) absolute in the rasters' datum, heights above ``ground_z``, metres. A
+        building that cannot be measured keeps its row with nulls and a flag saying why.
+    """
+    params = params or HeightsParams()
+    geoms, ids = _geometries(footprints, ids)
+    n = len(geoms)
+    if dsm.shape != dtm.shape or dsm.ndim != 2:
+        raise ValueError(f"dsm {dsm.shape} and dtm {dtm.shape} must be 2-D of the same shape")
+    if (
+        abs(transform.b) > 0
+        or abs(transform.d) > 0
+        or abs(abs(transform.e) - transform.a) > 1e-9 * transform.a
+    ):
+        raise ValueError("transform must be north-up with square pixels")
+    gsd = float(transform.a)
+    pixel_area = gsd * gsd
+    shape = dsm.shape
+    dsm = _as_nan(dsm, nodata)
+    dtm = _as_nan(dtm, nodata)
+    geoms, flags = _polygonal(geoms)
+
+    labels = rasterize_labels(geoms, transform, shape)
+    exclude = None
+    if other_footprints is not None:
+        other, _ = _geometries(other_footprints, ["x"] * _len(other_footprints))
+        exclude = rasterize_labels(other, transform, shape) > 0
+    erosion_px = 1 if params.roof_erosion_m is None else int(round(params.roof_erosion_m / gsd))
+    eroded = erode_labels(labels, erosion_px)
+    band_px = max(1, int(round(0.5 / gsd)))
+    core = erode_labels(labels, erosion_px + band_px)
+    rings = ring_labels(
+        labels, gsd_m=gsd, inner_m=params.ground_ring_inner_m, outer_m=params.ground_ring_outer_m,
+        exclude=exclude,
+    )  # fmt: skip
+
+    hp = float(params.height_percentile)
+    qs = sorted({50.0, 70.0, 90.0, hp})
+    full = zonal_stats(labels, dsm, n, percentiles=(50.0,))
+    roof_e = zonal_stats(eroded, dsm, n, percentiles=qs)
+    roof_f = zonal_stats(labels, dsm, n, percentiles=qs)
+    small = roof_e.count < params.min_roof_pixels
+    roof = _choose(small, roof_f, roof_e)
+    ring = zonal_stats(rings, dtm, n, percentiles=(params.ground_percentile, 50.0))
+    under = zonal_stats(labels, dtm, n, percentiles=(params.ground_percentile, 50.0))
+    with np.errstate(invalid="ignore"):
+        # Low percentile: cars, trees and unlisted sheds in the ring only raise DSM - DTM.
+        offset = zonal_stats(rings, dsm - dtm, n, percentiles=(10.0,)).percentiles[10.0]
+
+    # valid_fraction over the whole footprint, also the part outside the window.
+    left, top = transform.c, transform.f
+    box = shapely.box(left, top - shape[0] * gsd, left + shape[1] * gsd, top)
+    area = shapely.area(geoms)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        in_window = np.where(area > 0, shapely.area(shapely.intersection(geoms, box)) / area, 0.0)
+        valid_fraction = np.where(full.total > 0, full.count / full.total, 0.0) * in_window
+
+    use_ring = ring.count >= params.min_ground_pixels
+    pg = float(params.ground_percentile)
+    ground_z = np.where(use_ring, ring.percentiles[pg], under.percentiles[pg])
+    ground_min = np.where(use_ring, ring.minimum, under.minimum)
+    ground_max = np.where(use_ring, ring.maximum, under.maximum)
+    ground_count = np.where(use_ring, ring.count, under.count)
+    # Robust scatter of the ring's DTM: median absolute deviation from the ring median.
+    ring_med = np.concatenate([[np.nan], ring.percentiles[50.0]])[rings]
+    with np.errstate(invalid="ignore"):
+        ground_mad = zonal_stats(rings, np.abs(dtm - ring_med), n).percentiles[50.0]
+    del ring_med
+    ground_mad = np.where(use_ring, ground_mad, np.nan)
+    interp = np.full(n, np.nan)
+    if ground_interpolated is not None:
+        gi = np.asarray(ground_interpolated, dtype=np.float32)
+        ok = np.isfinite(dtm)
+        f_ring = zonal_stats(rings, gi, n, valid=ok).mean
+        f_under = zonal_stats(labels, gi, n, valid=ok).mean
+        interp = np.where(use_ring, f_ring, f_under)
+
+    spread = roof.percentiles[90.0] - roof.percentiles[50.0]
+    height = roof.percentiles[hp] - ground_z
+    order, start, count = group_pixels(labels, n, valid=np.isfinite(dsm))
+    flat_dsm = dsm.ravel()
+    eroded_flat = eroded.ravel() > 0
+    core_flat = core.ravel() > 0
+    cols_all = order % shape[1]
+    rows_all = order // shape[1]
+
+    types: list[str | None] = [None] * n
+    planes_out: list[list[dict[str, float]] | None] = [None] * n
+    parts_out: list[list[dict[str, object]] | None] = [None] * n
+    eave = np.full(n, np.nan)
+    ridge = np.full(n, np.nan)
+    for i in range(n):
+        fl = flags[i]
+        if any(f["code"] == "not_polygonal" for f in fl):
+            height[i] = np.nan
+            continue
+        if full.total[i] == 0:
+            fl.append(flag("outside_raster"))
+            height[i] = np.nan
+            continue
+        vf = valid_fraction[i]
+        if vf < params.min_valid_fraction or roof.count[i] < params.min_roof_pixels:
+            fl.append(flag("low_coverage", f"valid_fraction {vf:.2f}, {roof.count[i]} roof cells"))
+            height[i] = np.nan
+            continue
+        if vf < params.truncated_below_fraction:
+            fl.append(flag("truncated_by_nodata", f"valid_fraction {vf:.2f}"))
+        if small[i]:
+            fl.append(flag("small_footprint"))
+        if not use_ring[i]:
+            if not np.isfinite(ground_z[i]):
+                fl.append(flag("no_ground"))
+                height[i] = np.nan
+                continue
+            fl.append(flag("ground_from_footprint", f"{ring.count[i]} ring cells"))
+        if np.isfinite(interp[i]) and interp[i] > 0.5:
+            fl.append(flag("ground_mostly_interpolated", f"{interp[i]:.0%} of ground cells"))
+        if np.isfinite(offset[i]) and abs(offset[i]) > params.max_ground_offset_m:
+            fl.append(
+                flag("ground_offset", f"10th percentile of DSM-DTM in the ring {offset[i]:+.2f} m")
+            )
+        if height[i] < params.min_height_m:
+            fl.append(flag("negative_height", f"{height[i]:.2f} m"))
+            height[i] = np.nan
+            continue
+        if height[i] < params.low_height_m:
+            fl.append(flag("low_height", f"{height[i]:.2f} m"))
+
+        # Roof planes on the eroded roof (all cells for tiny footprints).
+        sl = slice(start[i], start[i] + count[i])
+        idx = order[sl]
+        sel = np.ones(len(idx), bool) if small[i] else eroded_flat[idx]
+        rr, cc = rows_all[sl][sel], cols_all[sl][sel]
+        z = flat_dsm[idx[sel]].astype(np.float64)
+        outline_z = flat_dsm[idx[sel & ~core_flat[idx]]].astype(np.float64)
+        x = transform.c + (cc + 0.5) * gsd
+        y = transform.f - (rr + 0.5) * gsd
+        step = max(1, int(np.ceil(len(z) / params.max_plane_points)))
+        z0 = float(np.median(z))
+        pts = np.column_stack([x - x.mean(), y - y.mean(), z - z0])[::step]
+        planes = fit_planes(
+            pts, pixel_area_m2=pixel_area * step, params=params, seed=_seed(ids[i], params.seed)
+        )
+        rs = classify_roof(planes, len(pts), outline_z, z, params=params, z_offset=z0)
+        types[i] = rs.roof_type
+        planes_out[i] = [
+            {
+                "slope_deg": round(p.slope_deg, 2),
+                "azimuth_deg": round(p.azimuth_deg, 1)
+                if p.slope_deg >= params.flat_slope_deg
+                else None,
+                "area_m2": round(p.area_m2, 2),
+                "roof_z": round(p.z_median + z0, 3),
+            }
+            for p in planes
+        ]
+        if rs.inlier_fraction < params.vegetation_inlier_fraction:
+            fl.append(
+                flag("possible_vegetation", f"{rs.inlier_fraction:.0%} of roof cells on planes")
+            )
+        eave[i] = rs.eave_z - ground_z[i]
+        ridge[i] = rs.ridge_z - ground_z[i]
+        if rs.roof_type == "multi-level" and len(rs.levels) > 1:
+            r0, c0 = int(rows_all[sl].min()), int(cols_all[sl].min())
+            r1, c1 = int(rows_all[sl].max()) + 1, int(cols_all[sl].max()) + 1
+            parts_out[i] = roof_parts(
+                labels[r0:r1, c0:c1] == i + 1, dsm[r0:r1, c0:c1], rs.levels,
+                transform=transform * Affine.translation(c0, r0), footprint=geoms[i],
+                ground_z=float(ground_z[i]), params=params,
+            )  # fmt: skip
+
+    measured = np.isfinite(height)
+    unc = height_uncertainty_m(
+        height_spread=spread, roof_count=roof.count, ground_mad_m=ground_mad,
+        ground_count=ground_count, ground_range_m=ground_max - ground_min,
+        interpolated_fraction=interp, valid_fraction=valid_fraction,
+        from_footprint=~use_ring, params=params,
+    )  # fmt: skip
+    m = np.where(measured, 1.0, np.nan)
+    has_ground = np.isfinite(ground_z) & np.array(
+        [not _null(f) or _only(f, "negative_height") for f in flags], dtype=bool
+    )
+    g = np.where(has_ground, 1.0, np.nan)
+    has_roof = np.array([not any(x["code"] in _NO_ROOF for x in f) for f in flags], dtype=bool)
+    r = np.where(has_roof, 1.0, np.nan)
+    table = pd.DataFrame(
+        {
+            "id": list(ids),
+            "ground_z": ground_z * g,
+            "ground_z_min": ground_min * g,
+            "ground_z_max": ground_max * g,
+            "roof_z_p50": roof.percentiles[50.0] * r,
+            "roof_z_p70": roof.percentiles[70.0] * r,
+            "roof_z_p90": roof.percentiles[90.0] * r,
+            "roof_z_max": roof.maximum * r,
+            "roof_z_min": roof.minimum * r,
+            "height": height * m,
+            "eave_height": eave * m,
+            "ridge_height": ridge * m,
+            "roof_type": types,
+            "roof_planes": planes_out,
+            "roof_parts": parts_out,
+            "valid_fraction": valid_fraction,
+            "ground_interpolated_fraction": interp * g,
+            "height_spread": spread * r,
+            "height_uncertainty_m": unc * m,
+            "roof_pixel_count": roof.count,
+            "ground_pixel_count": ground_count,
+            "flags": flags,
+        },
+        columns=list(COLUMNS),
+    )
+    return table
+
+
+_NO_ROOF = {"not_polygonal", "outside_raster", "low_coverage"}
+
+
+def _null(fl: list[dict[str, str]]) -> bool:
+    return any(f["code"] in _NO_ROOF | {"no_ground"} for f in fl)
+
+
+def _only(fl: list[dict[str, str]], code: str) -> bool:
+    return any(f["code"] == code for f in fl)
+
+
+def _choose(use_first: np.ndarray, a, b):
+    """Per-zone choice between two ZonalStats (first where ``use_first``)."""
+    from pipeline.heights.zonal import ZonalStats
+
+    def pick(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return np.where(use_first, x, y)
+
+    return ZonalStats(
+        pick(a.count, b.count), pick(a.total, b.total), pick(a.minimum, b.minimum),
+        pick(a.maximum, b.maximum), pick(a.mean, b.mean),
+        {q: pick(a.percentiles[q], b.percentiles[q]) for q in b.percentiles},
+    )  # fmt: skip
+
+
+def _as_nan(a: np.ndarray, nodata: float | None) -> np.ndarray:
+    out = np.asarray(a, dtype=np.float32)
+    bad = ~np.isfinite(out)
+    if nodata is not None and np.isfinite(nodata):
+        bad |= out == np.float32(nodata)
+    if bad.any():
+        out = np.where(bad, np.float32(np.nan), out)
+    return out
+
+
+def _len(obj: object) -> int:
+    return len(obj)  # type: ignore[arg-type]
+
+
+def _geometries(footprints: object, ids: Sequence[str] | None) -> tuple[np.ndarray, list[str]]:
+    """Shapely geometry array and string ids from a GeoDataFrame, GeoSeries or array."""
+    geom = getattr(footprints, "geometry", None)
+    if geom is not None and hasattr(footprints, "columns"):
+        arr = np.asarray(geom.values, dtype=object)
+        if ids is None:
+            if "id" not in footprints.columns:  # type: ignore[attr-defined]
+                raise ValueError("footprints need an 'id' column (or pass ids=)")
+            ids = footprints["id"].astype(str).tolist()  # type: ignore[index]
+    else:
+        arr = np.asarray(getattr(footprints, "values", footprints), dtype=object)
+        if ids is None:
+            ids = [str(i) for i in range(len(arr))]
+    ids = [str(i) for i in ids]
+    if len(ids) != len(arr):
+        raise ValueError(f"{len(ids)} ids for {len(arr)} footprints")
+    return arr, ids

@@ -1,0 +1,98 @@
+"""Parameters of the heights library (pydantic v2, ``extra="forbid"``, units in the names)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class HeightsParams(BaseModel):
+    """How building heights, ground levels and roof shapes are measured from DSM and DTM.
+
+    Lengths are metres in the working CRS; elevations are in the rasters' vertical datum.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # --- ground ---
+    ground_ring_inner_m: float = Field(1.0, ge=0.0, description="Ring starts this far outside.")
+    ground_ring_outer_m: float = Field(3.0, gt=0.0, description="Ring ends this far outside.")
+    ground_percentile: float = Field(
+        50.0, ge=0.0, le=100.0, description="Percentile of the ring's DTM used as ground_z."
+    )
+    min_ground_pixels: int = Field(
+        3, ge=1, description="Fewer valid ring pixels -> ground from the DTM under the footprint."
+    )
+    # --- roof ---
+    roof_erosion_m: float | None = Field(
+        None, ge=0.0, description="Footprint erosion before roof statistics; None = one pixel."
+    )
+    height_percentile: float = Field(
+        70.0, ge=0.0, le=100.0, description="Roof percentile for the LoD1.2 `height`."
+    )
+    min_roof_pixels: int = Field(3, ge=1, description="Fewer valid roof pixels -> unmeasurable.")
+    min_valid_fraction: float = Field(
+        0.3, ge=0.0, le=1.0, description="Below this DSM coverage -> unmeasurable."
+    )
+    truncated_below_fraction: float = Field(
+        0.95, ge=0.0, le=1.0, description="Below this DSM coverage -> flag truncated_by_nodata."
+    )
+    min_height_m: float = Field(
+        0.0, description="A height below this is reported as null with flag negative_height."
+    )
+    low_height_m: float = Field(2.0, description="A height below this gets flag low_height.")
+    max_ground_offset_m: float = Field(
+        1.0, gt=0.0, description="|p10 of DSM-DTM| in the ring above this -> flag ground_offset."
+    )
+    # --- roof planes ---
+    plane_backend: Literal["auto", "open3d", "numpy"] = "auto"
+    plane_distance_m: float = Field(0.15, gt=0.0, description="RANSAC inlier distance.")
+    max_planes: int = Field(6, ge=1, le=20)
+    max_plane_points: int = Field(4000, ge=50, description="Roof points sampled per building.")
+    min_plane_area_m2: float = Field(6.0, gt=0.0, description="Smaller planes are ignored.")
+    min_plane_fraction: float = Field(0.05, ge=0.0, le=1.0, description="Of roof points.")
+    ransac_iterations: int = Field(300, ge=10)
+    flat_slope_deg: float = Field(4.0, ge=0.0, lt=90.0, description="Flatter planes are flat.")
+    level_step_m: float = Field(
+        1.5, gt=0.0, description="Flat parts this much apart in height are separate levels."
+    )
+    min_level_area_m2: float = Field(12.0, gt=0.0, description="Smallest roof part (level).")
+    gable_outline_fraction: float = Field(
+        0.04,
+        ge=0.0,
+        le=1.0,
+        description="Outline pixels above mid-roof above this fraction -> gable, else hip.",
+    )
+    shed_plane_fraction: float = Field(0.8, gt=0.0, le=1.0)
+    vegetation_inlier_fraction: float = Field(
+        0.5, ge=0.0, le=1.0, description="Plane inliers below this fraction -> possible_vegetation."
+    )
+    # --- quality ---
+    dsm_noise_m: float = Field(0.05, ge=0.0, description="1-sigma DSM noise for uncertainty.")
+    dtm_noise_m: float = Field(0.05, ge=0.0, description="1-sigma measured-DTM noise.")
+    dtm_interpolated_noise_m: float = Field(
+        0.25, ge=0.0, description="1-sigma error of interpolated DTM cells."
+    )
+    max_unmeasurable_fraction: float = Field(
+        0.2, ge=0.0, le=1.0, description="More unmeasurable buildings than this fails the stage."
+    )
+    seed: int = Field(0, ge=0, description="Seed of the RANSAC sampling (results reproducible).")
+
+    @model_validator(mode="after")
+    def _ring_order(self) -> HeightsParams:
+        if self.ground_ring_outer_m <= self.ground_ring_inner_m:
+            raise ValueError("ground_ring_outer_m must be larger than ground_ring_inner_m")
+        return self
+
+    def required_overlap_m(self, gsd_m: float) -> float:
+        """Margin (metres) a tile's padded window needs beyond the buildings it measures.
+
+        ``2 * ring outer + 2 px``: the ground ring reaches ``ground_ring_outer_m`` (widened to
+        ``inner + 2 px`` on coarse grids) beyond the footprint, and which building a ring cell
+        belongs to depends on footprints up to that distance beyond it. Add the largest
+        building extent from its representative point (the stage assigns a building to the
+        tile containing its representative point).
+        """
+        outer = max(self.ground_ring_outer_m, self.ground_ring_inner_m + 2 * gsd_m)
+        return 2 * outer + 2 * gsd_m

@@ -1,0 +1,186 @@
+"""End-to-end cross-check: outputs, report, coverage, bad input, and the synthetic sample."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import geopandas as gpd
+import jsonschema
+import numpy as np
+import pytest
+import rasterio
+import shapely
+from rasterio.transform import from_origin
+
+from pipeline.crosscheck import (
+    CrosscheckParams,
+    CrosscheckReport,
+    RecordsMapping,
+    RecordsOutsideSurveyError,
+    crosscheck,
+    read_records,
+    write_report,
+)
+from pipeline.crosscheck.coverage import coverage_from_raster
+from pipeline.crosscheck.evaluate import score
+from pipeline.errors import CRSError, InputDataError, UserInputError
+
+CRS = "EPSG:32633"
+X0, Y0 = 500_000.0, 5_000_000.0
+
+
+def _frames(n: int = 20, shift=(0.0, 0.0)) -> tuple[gpd.GeoDataFrame, gpd.GeoDataFrame]:
+    xs = X0 + (np.arange(n) % 5) * 30.0
+    ys = Y0 + (np.arange(n) // 5) * 30.0
+    geoms = shapely.box(xs, ys, xs + 12, ys + 9)
+    dets = gpd.GeoDataFrame(
+        {"id": [f"b{i}" for i in range(n)], "height": np.linspace(4, 20, n)},
+        geometry=geoms,
+        crs=CRS,
+    )
+    rec_h = dets["height"].to_numpy() + 0.3
+    rec_h[3] += 5.0  # one wrong height
+    rec_h[4] = np.nan  # one unknown
+    recs = gpd.GeoDataFrame(
+        {"record_id": [f"r{i}" for i in range(n)], "record_height": rec_h},
+        geometry=shapely.box(xs + shift[0], ys + shift[1], xs + 12 + shift[0], ys + 9 + shift[1]),
+        crs=CRS,
+    )
+    return dets, recs
+
+
+def test_outputs_and_report(tmp_path: Path) -> None:
+    dets, recs = _frames(shift=(0.6, -0.4))
+    dets.loc[19, "height"] = np.nan
+    res = crosscheck(dets, recs, coverage=shapely.box(X0 - 50, Y0 - 50, X0 + 200, Y0 + 200))
+    b = res.buildings
+    for col in (
+        "match",
+        "record_id",
+        "iou",
+        "record_height",
+        "height_delta",
+        "offset_e",
+        "offset_n",
+        "height_mismatch",
+    ):
+        assert col in b.columns
+    assert (b["match"] == "matched").all() and (b["record_id"] == "r" + b["id"].str[1:]).all()
+    assert b["iou"].min() > 0.99  # drift removed before classifying
+    assert b["height_mismatch"].tolist() == [i == 3 for i in range(20)]
+    assert np.isnan(b.loc[4, "height_delta"]) and np.isnan(b.loc[19, "height_delta"])
+    assert b.loc[0, "height_delta"] == pytest.approx(-0.3)
+    r = res.report
+    assert r.drift.east_m == pytest.approx(0.6) and r.drift.north_m == pytest.approx(-0.4)
+    assert r.record_counts.matched == 20 and r.detection_counts.new == 0
+    assert r.heights.compared == 18 and r.heights.mismatched == 1
+    assert r.heights.no_record_height == 1 and r.heights.no_measured_height == 1
+    assert r.ids.height_mismatch_records == ["r3"]
+    assert (res.records["status"] == "matched").all()
+    # the records layer keeps the records where they were read (drift not applied)
+    assert shapely.equals(res.records.geometry.iloc[0], recs.geometry.iloc[0])
+    out = write_report(r, tmp_path / "reports" / "crosscheck.json")
+    back = CrosscheckReport.model_validate_json(out.read_text())
+    assert back == r and "crosscheck:" in r.summary_line()
+    schema = CrosscheckReport.model_json_schema(mode="serialization")
+    jsonschema.validate(json.loads(out.read_text()), schema)
+    assert not list((tmp_path / "reports").glob(".*tmp*"))
+
+
+def test_no_drift_applied_offsets_everything() -> None:
+    dets, recs = _frames(shift=(1.5, 0.0))
+    res = crosscheck(dets, recs, params=CrosscheckParams(apply_drift=False))
+    assert res.report.drift.estimated and not res.report.drift.applied
+    assert (res.buildings["match"] == "offset").all()
+    assert res.buildings["offset_e"].to_numpy() == pytest.approx(np.full(20, 1.5))
+
+
+def test_records_outside_survey(tmp_path: Path) -> None:
+    dets, recs = _frames()
+    far = recs.copy()
+    far["geometry"] = far.geometry.translate(50_000, 0)
+    with pytest.raises(RecordsOutsideSurveyError) as exc:
+        crosscheck(dets, far)
+    assert "none of the 20 records" in str(exc.value) and isinstance(exc.value, UserInputError)
+    res = crosscheck(
+        dets,
+        far,
+        coverage=shapely.box(X0 - 50, Y0 - 50, X0 + 200, Y0 + 200),
+        params=CrosscheckParams(fail_if_no_overlap=False),
+    )
+    assert res.report.record_counts.out_of_coverage == 20 and res.report.warnings
+
+
+def test_missing_vs_out_of_coverage_and_raster_coverage(tmp_path: Path) -> None:
+    dets, recs = _frames()
+    dets = dets.iloc[:10]  # records 10..19 have no detection
+    data = np.full((100, 200), 5.0, np.float32)
+    data[60:, :] = -9999.0  # southern part (rows 60+) is nodata
+    tif = tmp_path / "dsm.tif"
+    with rasterio.open(
+        tif,
+        "w",
+        driver="GTiff",
+        width=200,
+        height=100,
+        count=1,
+        dtype="float32",
+        crs=CRS,
+        transform=from_origin(X0 - 10, Y0 + 140, 1.0, 1.0),
+        nodata=-9999.0,
+    ) as dst:
+        dst.write(data, 1)
+    cov = coverage_from_raster(tif, CRS, simplify_m=0.0)
+    assert cov.area == pytest.approx(60 * 200)
+    res = crosscheck(dets, recs, coverage=tif)
+    status = res.records.set_index("record_id")["status"]
+    # valid rows span y in [Y0 + 80, Y0 + 140]: records r15-19 (y >= Y0 + 90) are judged,
+    # r10-14 (y in Y0 + 60..69) lie outside; r0-9 have detections and are matched anyway
+    assert (status[[f"r{i}" for i in range(15, 20)]] == "missing").all()
+    assert (status[[f"r{i}" for i in range(10, 15)]] == "out_of_coverage").all()
+    assert (status[[f"r{i}" for i in range(10)]] == "matched").all()
+    res2 = crosscheck(dets, recs, coverage=shapely.box(X0 - 10, Y0 - 10, X0 + 200, Y0 + 70))
+    s2 = res2.records.set_index("record_id")["status"]
+    assert (s2[[f"r{i}" for i in range(10, 15)]] == "missing").all()
+    assert (s2[[f"r{i}" for i in range(15, 20)]] == "out_of_coverage").all()
+    assert res2.report.ids.records["out_of_coverage"] == sorted(f"r{i}" for i in range(15, 20))
+
+
+def test_bad_detections() -> None:
+    dets, recs = _frames()
+    with pytest.raises(CRSError):
+        crosscheck(dets.to_crs(4326), recs)
+    dup = dets.copy()
+    dup.loc[1, "id"] = "b0"
+    with pytest.raises(InputDataError) as exc:
+        crosscheck(dup, recs)
+    assert exc.value.field == "detections.id"
+
+
+def test_records_reprojected_and_no_records() -> None:
+    dets, recs = _frames(shift=(0.5, 0.5))
+    res = crosscheck(dets, recs.to_crs(4326))
+    assert res.report.drift.east_m == pytest.approx(0.5, abs=1e-3)
+    empty = crosscheck(dets, recs.iloc[:0])
+    assert empty.report.detection_counts.new == 20 and empty.report.warnings
+
+
+@pytest.mark.parametrize("seed", [7, 23])
+def test_sample_scores(tmp_path: Path, seed: int) -> None:
+    from pipeline.sample import generate_sample
+
+    paths = generate_sample(
+        tmp_path / "s", seed=seed, extent_m=240.0, gsd_m=1.0, records_shift_m=(1.2, -0.7)
+    )
+    crs = json.loads(paths.truth_discrepancies.read_text())["crs"]
+    mapping = RecordsMapping(id_field="record_id")
+    records = read_records(paths.records, mapping=mapping, working_crs=crs)
+    dets = gpd.read_file(paths.truth_buildings)  # truth footprints stand in for detections
+    dets["id"] = dets["id"].astype(str)
+    res = crosscheck(dets, records, coverage=paths.dsm, mapping=mapping)
+    s = score(res, paths.truth_discrepancies)
+    assert s["drift_error_m"] < 0.2
+    for kind, v in s["kinds"].items():
+        assert v["precision"] >= 0.95 and v["recall"] >= 0.95, (kind, v)
+    assert s["offset_vector_error_m_max"] is None or s["offset_vector_error_m_max"] < 0.5
