@@ -202,7 +202,7 @@ def build_parser() -> argparse.ArgumentParser:
     except ImportError:  # the AR module is optional at import time of the CLI
         register_ar = None
     if register_ar is not None:
-        register_ar(sub)
+        register_ar(sub, parents=[common_options()])
     return parser
 
 

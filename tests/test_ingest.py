@@ -216,3 +216,41 @@ def test_corrupt_or_truncated_geotiff(
     assert str(dsm) in err and ("corrupt or truncated" in err or "not a readable" in err)
     with pytest.raises(InputIOError):
         prepare_survey(load_workflow(wf))
+
+
+def test_integer_dsm_with_scale_offset_and_16_bit_orthophoto(tmp_path: Path) -> None:
+    wf = make_survey(tmp_path)
+    with rasterio.open(tmp_path / "dsm.tif") as src:
+        dsm = src.read(1)
+        profile = src.profile
+    # Stored as int16 centimetres above 40 m (scale 0.01, offset 40), nodata -32768.
+    stored = np.where(dsm == -9999, -32768, np.round((dsm - 40.0) / 0.01)).astype("int16")
+    profile.update(dtype="int16", nodata=-32768)
+    with rasterio.open(tmp_path / "dsm.tif", "w", **profile) as dst:
+        dst.write(stored, 1)
+        dst.scales, dst.offsets = (0.01,), (40.0,)
+    with rasterio.open(tmp_path / "odm_orthophoto.tif") as src:
+        rgba = src.read()
+        oprofile = src.profile
+    rgb16 = (rgba[:3].astype("uint16") * 16 + 1000).astype("uint16")  # 12-bit-ish imagery
+    oprofile.update(dtype="uint16", count=3, photometric="RGB", nodata=0)
+    oprofile.pop("alpha", None)
+    with rasterio.open(tmp_path / "odm_orthophoto.tif", "w", **oprofile) as dst:
+        dst.write(rgb16)
+    res = run_workflow(wf, OPTS)
+    with rasterio.open(res.out_dir / "rasters/dsm.tif") as out:
+        got = out.read(1, masked=True)
+    np.testing.assert_allclose(
+        got.compressed(), np.ma.masked_equal(dsm, -9999).compressed(), atol=0.006
+    )
+    info = next(r for r in res.manifest.rasters if r.role == "orthophoto")
+    lo, hi = info.rescale
+    assert 1000 <= lo < 1100 and 4900 < hi <= 5080  # percentile stretch bounds, recorded
+    with rasterio.open(res.out_dir / "rasters/ortho.tif") as out:
+        ortho = out.read()
+    # 0.25 m input averaged 2x2 onto the 0.5 m grid, then stretched (lo, hi) -> (0, 255).
+    mean16 = rgb16.astype(float).reshape(3, 200, 2, 240, 2).mean(axis=(2, 4))
+    expect = np.clip((mean16 - lo) * 255.0 / (hi - lo), 0, 255)
+    valid = ortho[3] == 255
+    assert ortho.dtype == np.uint8 and valid.mean() > 0.99
+    assert np.abs(ortho[:3][:, valid] - expect[:, valid]).max() <= 1.5
