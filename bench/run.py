@@ -6,8 +6,9 @@ For each extent it writes a sample (``twin sample``), then in the same run measu
 * the alternative a user would otherwise write: read each raster whole, warp it onto the grid
   in memory with ``rasterio.warp.reproject``, subtract, and write COGs from memory,
 
-reporting the median wall time over ``--repeat`` runs and the peak RSS summed over the whole
-process tree (runner plus dask workers), sampled every 50 ms. Peak RSS of the pipeline must stay
+reporting the median wall time over ``--repeat`` runs, the peak RSS summed over the whole
+process tree (runner, scheduler and dask workers) and that of its largest single process,
+sampled every 50 ms. Peak RSS of the pipeline must stay
 flat as the survey grows; the in-memory alternative grows with the area.
 
 Usage::
@@ -33,28 +34,31 @@ import psutil
 HERE = Path(__file__).resolve().parent
 
 
-def _tree_rss(proc: psutil.Process) -> int:
-    total = 0
+def _tree_rss(proc: psutil.Process) -> dict[int, int]:
+    rss = {}
     for p in [proc, *proc.children(recursive=True)]:
         with contextlib.suppress(psutil.Error):  # a worker may exit between listing and reading
-            total += p.memory_info().rss
-    return total
+            rss[p.pid] = p.memory_info().rss
+    return rss
 
 
-def measure(cmd: list[str]) -> tuple[float, int]:
-    """Run ``cmd``; return (seconds, peak RSS of its process tree in bytes)."""
+def measure(cmd: list[str]) -> tuple[float, int, int]:
+    """Run ``cmd``; return (seconds, peak RSS summed over its process tree, peak RSS of its
+    largest single process), bytes."""
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ps = psutil.Process(proc.pid)
-    peak = 0
+    peak_total = peak_one = 0
     while proc.poll() is None:
-        with contextlib.suppress(psutil.Error):
-            peak = max(peak, _tree_rss(ps))
+        rss = _tree_rss(ps)
+        if rss:
+            peak_total = max(peak_total, sum(rss.values()))
+            peak_one = max(peak_one, max(rss.values()))
         time.sleep(0.05)
     seconds = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{proc.stderr.read().decode()}")
-    return seconds, peak
+    return seconds, peak_total, peak_one
 
 
 def main() -> None:
@@ -109,6 +113,7 @@ def main() -> None:
                 "megapixels": pixels / 1e6,
                 "pipeline_s": statistics.median(r[0] for r in runs),
                 "pipeline_peak_rss_mb": statistics.median(r[1] for r in runs) / 2**20,
+                "pipeline_largest_process_mb": statistics.median(r[2] for r in runs) / 2**20,
                 "ingest_mpx_per_s": pixels / 1e6 / stage_s["ingest"],
                 "naive_s": statistics.median(r[0] for r in naive),
                 "naive_peak_rss_mb": statistics.median(r[1] for r in naive) / 2**20,
@@ -116,7 +121,8 @@ def main() -> None:
             rows.append(row)
             print(
                 f"{extent:>5.0f} m  {row['megapixels']:6.1f} Mpx  "
-                f"pipeline {row['pipeline_s']:6.1f} s  {row['pipeline_peak_rss_mb']:7.0f} MB  "
+                f"pipeline {row['pipeline_s']:6.1f} s  {row['pipeline_peak_rss_mb']:7.0f} MB "
+                f"(largest process {row['pipeline_largest_process_mb']:4.0f} MB)  "
                 f"ingest {row['ingest_mpx_per_s']:5.2f} Mpx/s  |  in-memory "
                 f"{row['naive_s']:6.1f} s  {row['naive_peak_rss_mb']:7.0f} MB",
                 flush=True,

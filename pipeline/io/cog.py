@@ -14,7 +14,7 @@ from affine import Affine
 from pipeline.io.atomic import atomic_path
 
 #: GDAL settings for workers: a bounded block cache keeps memory independent of survey size.
-GDAL_ENV = {"GDAL_CACHEMAX": 256, "GDAL_NUM_THREADS": 1}
+GDAL_ENV = {"GDAL_CACHEMAX": 64, "GDAL_NUM_THREADS": 1}
 
 _GDAL_TYPES = {"uint8": "Byte", "float32": "Float32", "uint16": "UInt16", "int16": "Int16"}
 
