@@ -23,7 +23,9 @@ from pydantic import (
     model_validator,
 )
 
+from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
 from pipeline.errors import WorkflowError
+from pipeline.heights.params import HeightsParams
 from pipeline.pointcloud.params import PointCloudParams
 from pipeline.types import VerticalUnit
 
@@ -92,6 +94,10 @@ class Inputs(StrictModel):
     records: WorkflowPath | None = Field(
         None, description="Public building records (any OGR vector source), for `crosscheck`."
     )
+    records_mapping: RecordsMapping = Field(
+        default_factory=RecordsMapping,
+        description="Which layer and fields of `records` hold the id, height and storeys.",
+    )
 
     @model_validator(mode="after")
     def _elevations_given(self) -> Inputs:
@@ -144,6 +150,8 @@ class StagesConfig(StrictModel):
     """Per-stage parameters, one sub-model per stage."""
 
     ingest: IngestParams = IngestParams()
+    heights: HeightsParams = Field(default_factory=HeightsParams)
+    crosscheck: CrosscheckParams = Field(default_factory=CrosscheckParams)
 
 
 class Workflow(StrictModel):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -86,6 +86,9 @@ class StageRecord(_Model):
     tasks_total: int = 0
     tasks_executed: int = 0
     tasks_cached: int = 0
+    summary: dict[str, Any] = Field(
+        default_factory=dict, description="Stage-specific counts (buildings, flags, classes...)."
+    )
 
 
 class ErrorRecord(_Model):

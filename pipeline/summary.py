@@ -21,6 +21,12 @@ def format_summary(result: RunResult) -> str:
             f"  {s.name:<12} {s.status:<8} {s.tasks_total:>5} {s.tasks_executed:>4} "
             f"{s.tasks_cached:>7} {s.seconds:>8.1f}"
         )
+    for s in m.stages:
+        if s.summary:
+            lines.append(
+                f"  {s.name}: "
+                + ", ".join(f"{k} {v}" for k, v in s.summary.items() if not isinstance(v, dict))
+            )
     lines.append("  artefacts")
     for role, rel in m.artifacts.items():
         lines.append(f"    {role:<20} {rel}")

@@ -218,6 +218,7 @@ def _run_stage(
         manifest.artifacts[role] = rel  # type: ignore[index]
     for name, value in output.manifest_updates.items():
         setattr(manifest, name, value)
+    rec.summary = output.summary
     rec.status = "done"
     rec.seconds = round(time.monotonic() - t0, 3)
 

@@ -37,6 +37,7 @@ class StageOutput:
 
     artifacts: dict[str, str] = field(default_factory=dict)
     manifest_updates: dict[str, Any] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)  # counts for the manifest and summary
 
 
 StagePlan = Generator[list[TaskSpec], list[TaskResult], StageOutput]

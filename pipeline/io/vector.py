@@ -1,0 +1,46 @@
+"""Vector layers: GeoPackage writing with stable bytes, and per-tile reads.
+
+GDAL stamps GeoPackages with the current time (``gpkg_contents.last_change``); the runner's
+cache and the kill-and-resume guarantee need the same content to give the same bytes, so every
+write fixes that stamp (``OGR_CURRENT_DATE``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import geopandas as gpd
+import pyogrio
+from pyogrio.errors import DataSourceError
+
+from pipeline.errors import InputIOError
+from pipeline.io.atomic import atomic_path
+from pipeline.types import BBox
+
+#: Timestamp written into every GeoPackage we produce (content, not time, identifies a file).
+FIXED_DATE = "2000-01-01T00:00:00.000Z"
+
+
+def write_gpkg(layers: Mapping[str, gpd.GeoDataFrame], path: str | Path) -> None:
+    """Write ``layers`` (name -> frame) into one GeoPackage at ``path``, atomically."""
+    # A process-wide GDAL option; every GeoPackage this package writes wants the same value.
+    pyogrio.set_gdal_config_options({"OGR_CURRENT_DATE": FIXED_DATE})
+    with atomic_path(path) as tmp:
+        for i, (name, frame) in enumerate(layers.items()):
+            pyogrio.write_dataframe(
+                frame,
+                tmp,
+                layer=name,
+                driver="GPKG",
+                append=i > 0,
+                layer_options={"SPATIAL_INDEX": "YES"},
+            )
+
+
+def read_layer(path: str | Path, layer: str, *, bbox: BBox | None = None) -> gpd.GeoDataFrame:
+    """Read ``layer`` of ``path``, optionally only features intersecting ``bbox`` (layer CRS)."""
+    try:
+        return pyogrio.read_dataframe(path, layer=layer, bbox=bbox)
+    except DataSourceError as exc:
+        raise InputIOError(f"cannot read layer {layer!r} ({exc})", path=path) from None

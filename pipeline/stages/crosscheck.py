@@ -1,0 +1,118 @@
+"""Stage ``crosscheck``: buildings against public building records.
+
+One task for the whole survey (matching is vectorised with an STRtree: 100,000 x 100,000 in
+about 10 s). It reads the ``buildings`` layer (with heights), the records
+(``inputs.records`` with ``inputs.records_mapping``), and the DSM's valid area as coverage, and
+writes the final ``buildings.gpkg`` (layers ``buildings`` with match columns and ``records``
+with each record's status) and ``reports/crosscheck.json``. Without records the buildings are
+published unchanged and no report is written.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from typing import Any
+
+import geopandas as gpd
+
+from pipeline.config import Workflow
+from pipeline.crosscheck import CrosscheckParams, RecordsMapping, crosscheck, read_records
+from pipeline.crosscheck.report import write_report
+from pipeline.io.vector import read_layer, write_gpkg
+from pipeline.runner.stage import StageContext, StageOutput, StagePlan
+from pipeline.runner.tasks import TaskSpec
+
+BUILDINGS = "buildings.gpkg"
+REPORT = "reports/crosscheck.json"
+
+
+def _jsonable(frame: gpd.GeoDataFrame) -> gpd.GeoDataFrame:
+    """Lists (record_ids, detection_ids) become JSON text: GeoPackage columns are scalar."""
+    out = frame.copy()
+    for col in out.columns:
+        if col != "geometry" and out[col].map(lambda v: isinstance(v, list | tuple)).any():
+            out[col] = out[col].map(lambda v: json.dumps(list(v)) if v is not None else None)
+    return out
+
+
+def crosscheck_task(
+    *,
+    buildings: str,
+    records: str | None,
+    mapping: Mapping[str, Any],
+    params: Mapping[str, Any],
+    coverage: str,
+    working_crs: str,
+    out_path: str,
+    report_path: str,
+) -> dict[str, Any]:
+    """Task: classify every building and record; write the layers and the report."""
+    detections = read_layer(buildings, "buildings")
+    if records is None:
+        write_gpkg({"buildings": detections}, out_path)
+        return {}
+    recs = read_records(
+        records, mapping=RecordsMapping.model_validate(dict(mapping)), working_crs=working_crs
+    )
+    result = crosscheck(
+        detections,
+        recs,
+        coverage=coverage,
+        params=CrosscheckParams.model_validate(dict(params)),
+        mapping=RecordsMapping.model_validate(dict(mapping)),
+    )
+    write_gpkg(
+        {"buildings": _jsonable(result.buildings), "records": _jsonable(result.records)},
+        out_path,
+    )
+    write_report(result.report, report_path)
+    report = result.report
+    return {
+        "summary": {
+            "line": report.summary_line(),
+            "detections": report.detection_counts.model_dump(),
+            "records": report.record_counts.model_dump(),
+        }
+    }
+
+
+class CrosscheckStage:
+    """``buildings`` + records -> match columns, ``records`` layer, report."""
+
+    name = "crosscheck"
+    depends_on: tuple[str, ...] = ("heights",)
+
+    def params(self, workflow: Workflow) -> dict[str, Any]:
+        return {
+            "crosscheck": workflow.stages.crosscheck.model_dump(mode="json"),
+            "mapping": workflow.inputs.records_mapping.model_dump(mode="json"),
+        }
+
+    def plan(self, ctx: StageContext) -> StagePlan:
+        records = ctx.workflow.inputs.records
+        buildings = ctx.path("buildings")
+        outputs = (BUILDINGS, REPORT) if records is not None else (BUILDINGS,)
+        results = yield [
+            TaskSpec(
+                name="crosscheck",
+                func=crosscheck_task,
+                kwargs={
+                    "buildings": str(buildings),
+                    "records": str(records) if records is not None else None,
+                    "mapping": ctx.workflow.inputs.records_mapping.model_dump(mode="json"),
+                    "params": ctx.workflow.stages.crosscheck.model_dump(mode="json"),
+                    "coverage": str(ctx.path("dsm")),
+                    "working_crs": ctx.survey.grid.crs,
+                    "out_path": str(ctx.out_dir / BUILDINGS),
+                    "report_path": str(ctx.out_dir / REPORT),
+                },
+                outputs=outputs,
+                inputs=(buildings, ctx.path("dsm"), *((records,) if records else ())),
+            )
+        ]
+        artifacts = {"buildings": BUILDINGS}
+        if records is not None:
+            artifacts["crosscheck_report"] = REPORT
+        summary = results[0].payload.get("summary", {})
+        return StageOutput(artifacts=artifacts, summary=summary)

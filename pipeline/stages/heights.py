@@ -1,0 +1,179 @@
+"""Stage ``heights``: every building's ground, roof percentiles, height, roof shape and quality.
+
+Per tile (one dask task each) the buildings whose representative point lies in the tile's core
+are measured over a window of the DSM/DTM reaching :meth:`HeightsParams.required_overlap_m`
+beyond them (so results do not depend on the tiling); every other building in that window is
+passed as a neighbour whose pixels never count as ground. A last task joins the per-tile tables
+to the ``buildings`` layer (role ``buildings``) and checks the unmeasurable fraction.
+Heights are metres; elevations (``*_z*``) are absolute in the survey's vertical datum.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import rasterio
+import shapely
+from rasterio.windows import from_bounds
+
+from pipeline.config import Workflow
+from pipeline.constants import WORK_DIR
+from pipeline.grid import WorkingGrid, make_tiles
+from pipeline.heights import HeightsParams, check_unmeasurable, measure_buildings, summarise
+from pipeline.io.atomic import write_bytes_atomic
+from pipeline.io.vector import read_layer, write_gpkg
+from pipeline.runner.stage import StageContext, StageOutput, StagePlan
+from pipeline.runner.tasks import TaskSpec
+from pipeline.types import BBox
+
+BUILDINGS_LAYER = "buildings"
+OUTPUT = "stages/heights/buildings.gpkg"
+
+
+def _window_of(bounds: BBox, grid: WorkingGrid) -> rasterio.windows.Window:
+    win = from_bounds(*bounds, transform=grid.transform).round_offsets().round_lengths()
+    return win.intersection(rasterio.windows.Window(0, 0, grid.width, grid.height))
+
+
+def _read(path: str | None, window: rasterio.windows.Window) -> np.ndarray | None:
+    if path is None:
+        return None
+    with rasterio.open(path) as src:
+        return src.read(1, window=window)
+
+
+def heights_tile(
+    *,
+    buildings: str,
+    core_bounds: BBox,
+    grid: Mapping[str, Any],
+    rasters: Mapping[str, str | None],
+    params: Mapping[str, Any],
+    out_path: str,
+) -> dict[str, Any]:
+    """Task: measure the buildings of one tile; writes their rows as JSON."""
+    wg = WorkingGrid.from_dict(dict(grid))
+    hp = HeightsParams.model_validate(dict(params))
+    margin = hp.required_overlap_m(wg.resolution_m)
+    left, bottom, right, top = core_bounds
+    near = read_layer(buildings, BUILDINGS_LAYER, bbox=core_bounds)
+    rep = shapely.point_on_surface(near.geometry.values)
+    x, y = shapely.get_x(rep), shapely.get_y(rep)
+    # Half-open core: a point on a shared edge belongs to exactly one tile.
+    own = near[(x >= left) & (x < right) & (y > bottom) & (y <= top)]
+    rows: list[dict[str, Any]] = []
+    if len(own):
+        bx0, by0, bx1, by1 = own.total_bounds
+        box = (bx0 - margin, by0 - margin, bx1 + margin, by1 + margin)
+        window = _window_of(box, wg)
+        around = read_layer(buildings, BUILDINGS_LAYER, bbox=box)
+        others = around[~around["id"].isin(own["id"])]
+        interp = _read(rasters.get("dtm_interpolated"), window)
+        table = measure_buildings(
+            own.reset_index(drop=True),
+            _read(rasters["dsm"], window),
+            _read(rasters["dtm"], window),
+            rasterio.windows.transform(window, wg.transform),
+            params=hp,
+            ground_interpolated=None if interp is None else interp == 1,
+            other_footprints=others.geometry.values if len(others) else None,
+        )
+        rows = json.loads(table.to_json(orient="records"))
+    text = json.dumps(rows, sort_keys=True, separators=(",", ":"))
+    write_bytes_atomic(out_path, text.encode())
+    return {"buildings": len(rows)}
+
+
+def heights_join(
+    *,
+    buildings: str,
+    tables: list[str],
+    params: Mapping[str, Any],
+    out_path: str,
+) -> dict[str, Any]:
+    """Task: join the per-tile tables to the buildings layer; check what could be measured."""
+    frame = read_layer(buildings, BUILDINGS_LAYER)
+    rows = [row for t in tables for row in json.loads(Path(t).read_text())]
+    table = pd.DataFrame(rows)
+    if len(frame) != len(table) or set(frame["id"]) != set(table.get("id", [])):
+        raise RuntimeError(
+            f"tiles measured {len(table)} buildings of {len(frame)}: the tile assignment lost "
+            "or duplicated some"
+        )
+    check_unmeasurable(table, HeightsParams.model_validate(dict(params)), source=buildings)
+    # Nested values (flags, roof planes, parts) go into the GeoPackage as JSON text.
+    for col in table.columns:
+        if table[col].map(lambda v: isinstance(v, list | dict)).any():
+            table[col] = table[col].map(lambda v: json.dumps(v, sort_keys=True))
+    keep = [c for c in frame.columns if c == "id" or c not in table.columns]
+    merged = frame[keep].merge(table, on="id", how="left", validate="one_to_one")
+    merged = merged.sort_values("id").reset_index(drop=True)
+    write_gpkg({BUILDINGS_LAYER: merged.set_geometry("geometry")}, out_path)
+    return {"summary": summarise(pd.DataFrame(rows))}
+
+
+class HeightsStage:
+    """``buildings`` layer + DSM/DTM -> heights columns (role ``buildings``)."""
+
+    name = "heights"
+    depends_on: tuple[str, ...] = ("segment",)
+
+    def params(self, workflow: Workflow) -> dict[str, Any]:
+        return {
+            "heights": workflow.stages.heights.model_dump(mode="json"),
+            "tiling": workflow.tiling.model_dump(mode="json"),
+        }
+
+    def plan(self, ctx: StageContext) -> StagePlan:
+        grid = ctx.survey.grid
+        tiling = ctx.workflow.tiling
+        params = ctx.workflow.stages.heights.model_dump(mode="json")
+        buildings = ctx.path("buildings")
+        rasters = {
+            role: str(ctx.path(role)) if role in ctx.artifacts else None
+            for role in ("dsm", "dtm", "dtm_interpolated")
+        }
+        inputs = (buildings, *(Path(p) for p in rasters.values() if p))
+        tiles = make_tiles(grid, tile_size_m=tiling.tile_size_m, overlap_m=0.0)
+        rel = {t.id: f"{WORK_DIR}/heights/{t.id}.json" for t in tiles}
+        yield [
+            TaskSpec(
+                name=f"tile-{t.id}",
+                func=heights_tile,
+                kwargs={
+                    "buildings": str(buildings),
+                    "core_bounds": t.core_bounds(grid),
+                    "grid": grid.to_dict(),
+                    "rasters": rasters,
+                    "params": params,
+                    "out_path": str(ctx.out_dir / rel[t.id]),
+                },
+                outputs=(rel[t.id],),
+                inputs=inputs,
+                params={"core": t.core_bounds(grid), "grid": grid.to_dict()},
+            )
+            for t in tiles
+        ]
+        results = yield [
+            TaskSpec(
+                name="join",
+                func=heights_join,
+                kwargs={
+                    "buildings": str(buildings),
+                    "tables": [str(ctx.out_dir / r) for r in rel.values()],
+                    "params": params,
+                    "out_path": str(ctx.out_dir / OUTPUT),
+                },
+                outputs=(OUTPUT,),
+                inputs=(buildings, *(ctx.out_dir / r for r in rel.values())),
+            )
+        ]
+        return StageOutput(
+            artifacts={"buildings": OUTPUT},
+            summary=results[0].payload.get("summary", {}),
+        )

@@ -1,0 +1,50 @@
+"""Test doubles for stages not under test (importable by dask workers: tests/ is on sys.path)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import geopandas as gpd
+
+from pipeline.io.vector import write_gpkg
+from pipeline.runner.stage import StageContext, StageOutput, StagePlan
+from pipeline.runner.tasks import TaskSpec
+
+TRUTH_BUILDINGS = "stages/segment/buildings.gpkg"
+
+
+def write_truth_buildings(*, truth: str, crs_wkt: str, out_path: str) -> dict[str, Any]:
+    frame = gpd.read_file(truth).to_crs(crs_wkt)
+    frame = frame[["id", "geometry"]].assign(id=lambda f: "t" + f["id"].astype(str))
+    write_gpkg({"buildings": frame}, out_path)
+    return {"buildings": len(frame)}
+
+
+class TruthFootprints:
+    """Stands in for ``segment``: publishes the sample's true footprints as ``buildings``."""
+
+    name = "segment"
+    depends_on: tuple[str, ...] = ("tile",)
+
+    def __init__(self, truth: Path) -> None:
+        self.truth = truth
+
+    def params(self, workflow: object) -> dict[str, Any]:
+        return {}
+
+    def plan(self, ctx: StageContext) -> StagePlan:
+        yield [
+            TaskSpec(
+                name="truth",
+                func=write_truth_buildings,
+                kwargs={
+                    "truth": str(self.truth),
+                    "crs_wkt": ctx.survey.grid.crs,
+                    "out_path": str(ctx.out_dir / TRUTH_BUILDINGS),
+                },
+                outputs=(TRUTH_BUILDINGS,),
+                inputs=(self.truth,),
+            )
+        ]
+        return StageOutput(artifacts={"buildings": TRUTH_BUILDINGS})

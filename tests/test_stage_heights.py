@@ -1,0 +1,89 @@
+"""The heights stage in the runner, fed the sample's true footprints (segment stand-in)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import geopandas as gpd
+import numpy as np
+import pytest
+from stage_doubles import TruthFootprints
+
+from pipeline.io.vector import read_layer
+from pipeline.runner import RunOptions, run_workflow
+from pipeline.sample import generate_sample
+from pipeline.stages import IngestStage, TileStage
+from pipeline.stages.heights import HeightsStage
+
+
+@pytest.fixture(scope="module")
+def sample(tmp_path_factory: pytest.TempPathFactory):
+    root = tmp_path_factory.mktemp("heights")
+    paths = generate_sample(root / "s", seed=11, extent_m=160.0, gsd_m=0.2)
+    return paths
+
+
+def _stages(paths) -> list:
+    return [IngestStage(), TileStage(), TruthFootprints(paths.truth_buildings), HeightsStage()]
+
+
+def test_heights_stage_measures_every_building_once(sample, tmp_path: Path) -> None:
+    res = run_workflow(
+        sample.workflow, RunOptions(out=tmp_path / "a", workers=2), stages=_stages(sample)
+    )
+    m = res.manifest
+    assert m.artifacts["buildings"] == "stages/heights/buildings.gpkg"
+    out = read_layer(res.out_dir / m.artifacts["buildings"], "buildings")
+    truth = gpd.read_file(sample.truth_buildings)
+    assert len(out) == len(truth) and out["id"].is_unique
+    err = (
+        out.set_index("id")["height"]
+        - truth.assign(id="t" + truth["id"].astype(str)).set_index("id")["height"]
+    ).abs()
+    assert err.notna().all()
+    # Same target as issue 5 on unseen seeds (median 0.2 m, p90 0.6 m), here with true outlines.
+    assert err.median() <= 0.2 and np.percentile(err, 90) <= 0.6
+    heights = next(s for s in m.stages if s.name == "heights")
+    assert heights.summary["buildings"] == len(truth)
+
+
+def test_heights_do_not_depend_on_the_tiling(sample, tmp_path: Path) -> None:
+    import yaml
+
+    a = run_workflow(
+        sample.workflow, RunOptions(out=tmp_path / "a", workers=2), stages=_stages(sample)
+    )
+    wf = yaml.safe_load(Path(sample.workflow).read_text())
+    wf["tiling"]["tile_size_m"] = 37.0
+    other = Path(sample.workflow).with_name("wf37.yaml")
+    other.write_text(yaml.safe_dump(wf))
+    b = run_workflow(other, RunOptions(out=tmp_path / "b", workers=2), stages=_stages(sample))
+    fa = read_layer(a.out_dir / a.manifest.artifacts["buildings"], "buildings")
+    fb = read_layer(b.out_dir / b.manifest.artifacts["buildings"], "buildings")
+    cols = ["id", "ground_z", "roof_z_p70", "height", "roof_type"]
+    assert fa[cols].equals(fb[cols])
+
+
+def test_crosscheck_stage_after_heights(sample, tmp_path: Path) -> None:
+    import json
+
+    from pipeline.stages.crosscheck import CrosscheckStage
+
+    stages = [*_stages(sample), CrosscheckStage()]
+    res = run_workflow(sample.workflow, RunOptions(out=tmp_path / "c", workers=2), stages=stages)
+    m = res.manifest
+    assert m.artifacts["buildings"] == "buildings.gpkg"
+    assert m.artifacts["crosscheck_report"] == "reports/crosscheck.json"
+    report = json.loads((res.out_dir / "reports/crosscheck.json").read_text())
+    buildings = read_layer(res.out_dir / "buildings.gpkg", "buildings")
+    records = read_layer(res.out_dir / "buildings.gpkg", "records")
+    assert {"match", "record_id", "iou", "height", "ground_z"} <= set(buildings.columns)
+    assert "status" in records.columns
+    truth = json.loads(Path(sample.truth_discrepancies).read_text())
+    missing_truth = {
+        b for d in truth["discrepancies"] if d["kind"] == "missing" for b in d["building_ids"]
+    }
+    new = set(buildings.loc[buildings["match"] == "new", "id"])
+    # Buildings the records lack (injected "missing") come out as `new`, with true outlines.
+    assert {f"t{b}" for b in missing_truth} <= new
+    assert sum(report["detection_counts"].values()) >= len(buildings)
