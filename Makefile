@@ -17,6 +17,10 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 system-deps:
 	bash scripts/system-deps.sh
 
+# The Khronos glTF Validator (npm), pinned by tools/node/package-lock.json.
+tools/node/node_modules/.package-lock.json: tools/node/package-lock.json
+	npm ci --prefix tools/node --no-audit --no-fund --loglevel=error
+
 demo: system-deps $(VENV)/.installed
 	$(BIN)/twin sample $(DEMO)
 	$(BIN)/twin run $(DEMO)/workflow.yaml
@@ -29,7 +33,7 @@ lint: $(VENV)/.installed
 schemas: $(VENV)/.installed
 	$(BIN)/twin schema --write
 
-test: system-deps $(VENV)/.installed
+test: system-deps $(VENV)/.installed tools/node/node_modules/.package-lock.json
 	$(BIN)/twin schema --check
 	$(MAKE) lint
 	$(BIN)/python -m pytest -q

@@ -41,11 +41,17 @@ def _registry() -> dict[str, Callable[[], type[BaseModel]]]:
 
         return CrosscheckReport
 
+    def twin_index() -> type[BaseModel]:
+        from pipeline.export.index import TwinIndex
+
+        return TwinIndex
+
     models: dict[str, Callable[[], type[BaseModel]]] = {
         "workflow.schema.json": workflow,
         "manifest.schema.json": manifest,
         "building-heights.schema.json": building_heights,
         "crosscheck-report.schema.json": crosscheck_report,
+        "twin-index.schema.json": twin_index,
     }
     try:
         from pipeline.ar import models as ar_models

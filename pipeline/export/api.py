@@ -1,0 +1,441 @@
+"""``export_twin``: buildings -> ``OUT/twin/`` (GeoJSON, GLB per tile, tileset.json, index.json)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyproj
+import shapely
+from shapely.geometry import Polygon
+
+from pipeline.errors import CRSError, InputDataError
+from pipeline.export import attributes as attrs
+from pipeline.export import geojson as gj
+from pipeline.export.enu import TileFrame, lonlat_of
+from pipeline.export.geoid import HeightModel, resolve_height_model
+from pipeline.export.geometry import polygons_of, repair_footprints
+from pipeline.export.glb import glb_bytes
+from pipeline.export.index import (
+    Counts,
+    HeightsInfo,
+    LocalOrigin,
+    TileEntry,
+    TileSchemeInfo,
+    TwinIndex,
+)
+from pipeline.export.mesh import Block, build_mesh
+from pipeline.export.params import ExportParams
+from pipeline.export.scheme import TileScheme
+from pipeline.export.tileset import TileContent, build_tileset
+from pipeline.io.atomic import write_bytes_atomic
+
+LOD13_MIN_COVER = 0.9  # roof parts must cover this share of the footprint, else LoD1.2
+
+
+@dataclass
+class ExportResult:
+    """What :func:`export_twin` wrote (absolute paths) and counted."""
+
+    twin_dir: Path
+    buildings_geojson: Path
+    tileset: Path
+    index: Path
+    glbs: list[Path]
+    tile_geojsons: list[Path]
+    counts: dict[str, int]
+    heights_in_ecef: str
+    geoid_model: str | None
+    warnings: list[str] = field(default_factory=list)
+
+
+def _flag(flags: list[list[dict[str, str]]], i: int, code: str, reason: str) -> None:
+    flags[i].append({"code": code, "reason": reason})
+
+
+def _crs_label(crs: str) -> str:
+    c = pyproj.CRS.from_user_input(crs)
+    auth = c.to_authority(min_confidence=90)
+    return f"{auth[0]}:{auth[1]}" if auth else c.to_wkt()
+
+
+def _blocks_of(
+    i: int,
+    parts: list[Polygon],
+    ground: float,
+    roof: float,
+    roof_parts: list[dict[str, Any]],
+    params: ExportParams,
+    flags: list[list[dict[str, str]]],
+    feature: int,
+) -> tuple[list[Block], str]:
+    """Prisms of building ``i``: LoD1.3 blocks from roof parts when usable, else LoD1.2."""
+    if params.lod13 and roof_parts:
+        blocks, footprint_area = [], sum(p.area for p in parts)
+        try:
+            for rp in roof_parts:
+                top = float(rp.get("roof_z", ground + float(rp["height"])))
+                for poly in polygons_of(shapely.from_wkt(rp["wkt"]), params.min_area_m2):
+                    if np.isfinite(top) and top > ground:
+                        blocks.append(Block(poly, ground, top, feature))
+        except (KeyError, TypeError, ValueError, shapely.errors.GEOSException) as exc:
+            blocks = []
+            _flag(flags, i, "lod13_fallback", f"unreadable roof_parts ({exc}); LoD1.2 used")
+        else:
+            cover = sum(b.polygon.area for b in blocks) / max(footprint_area, 1e-9)
+            if blocks and cover >= LOD13_MIN_COVER:
+                return blocks, "1.3"
+            _flag(
+                flags,
+                i,
+                "lod13_fallback",
+                f"roof parts cover {cover:.0%} of the footprint; LoD1.2 used",
+            )
+    return [Block(p, ground, roof, feature) for p in parts], "1.2"
+
+
+def _check_input(buildings: Any, working_crs: str) -> pd.DataFrame:
+    if not hasattr(buildings, "geometry") or "id" not in buildings.columns:
+        raise InputDataError("buildings must be a GeoDataFrame with an 'id' column", field="id")
+    if buildings.crs is not None and not pyproj.CRS.from_user_input(buildings.crs).equals(
+        pyproj.CRS.from_user_input(working_crs), ignore_axis_order=True
+    ):
+        raise CRSError(
+            f"buildings are in {buildings.crs.to_string()}, not the working CRS {working_crs}",
+            field="geometry",
+        )
+    ids = buildings["id"]
+    if ids.isna().any():
+        raise InputDataError(f"{int(ids.isna().sum())} buildings have no id", field="id")
+    ids = ids.astype(str)
+    dup = ids[ids.duplicated()].unique()
+    if len(dup):
+        raise InputDataError(f"building ids must be unique; repeated: {list(dup[:5])}", field="id")
+    frame = pd.DataFrame(buildings.drop(columns=buildings.geometry.name)).copy()
+    frame["id"] = ids.to_numpy()
+    return frame
+
+
+def export_twin(
+    buildings: Any,
+    out_dir: Path,
+    *,
+    working_crs: str,
+    vertical_datum: str | None,
+    params: ExportParams,
+) -> ExportResult:
+    """Write the twin for AR clients under ``out_dir/twin/``.
+
+    Parameters
+    ----------
+    buildings:
+        GeoDataFrame in ``working_crs`` (projected, metres): ``id`` (unique), polygon
+        footprints, and the heights columns (``ground_z``, ``height`` in metres in the input
+        vertical datum; optional ``roof_type``, ``roof_parts``, ``flags``) and crosscheck
+        columns (``match``, ``record_id``), any of which may be absent. Every column is
+        carried into the GeoJSON.
+    out_dir:
+        Output folder; ``twin/`` inside it is replaced as a whole (written beside it, then
+        renamed), so readers never see a half-written twin. Call under the run lock.
+    working_crs:
+        CRS of the geometries (e.g. ``"EPSG:5186"``).
+    vertical_datum:
+        Datum of the heights as stated by the inputs (e.g. ``"EPSG:5709"``, ``"KGD2002"``,
+        ``"ellipsoidal"``); ``None`` when not stated (then treated as orthometric).
+    params:
+        :class:`ExportParams` (tile size, geoid grid, acceptance of orthometric heights...).
+
+    Raises
+    ------
+    GeoidRequiredError
+        Orthometric heights, no geoid grid and no ``accept_orthometric`` (nothing written).
+    CRSError, InputDataError
+        Buildings not in the working CRS, missing or repeated ids.
+    """
+    frame = _check_input(buildings, working_crs)
+    heights = resolve_height_model(vertical_datum, params)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for stale in list(out_dir.glob(".twin.tmp-*")) + list(out_dir.glob(".twin.old-*")):
+        shutil.rmtree(stale, ignore_errors=True)
+    tmp = out_dir / f".twin.tmp-{uuid.uuid4().hex[:12]}"
+    try:
+        result = _write(
+            frame,
+            np.asarray(buildings.geometry.values, dtype=object),
+            tmp,
+            working_crs,
+            heights,
+            params,
+        )
+        final = out_dir / "twin"
+        old = out_dir / f".twin.old-{uuid.uuid4().hex[:12]}"
+        if final.exists():
+            os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return _relocate(result, tmp, out_dir / "twin")
+
+
+def _relocate(r: ExportResult, old: Path, new: Path) -> ExportResult:
+    def mv(p: Path) -> Path:
+        return new / p.relative_to(old)
+
+    r.twin_dir = new
+    r.buildings_geojson, r.tileset, r.index = mv(r.buildings_geojson), mv(r.tileset), mv(r.index)
+    r.glbs = [mv(p) for p in r.glbs]
+    r.tile_geojsons = [mv(p) for p in r.tile_geojsons]
+    return r
+
+
+def _write(
+    frame: pd.DataFrame,
+    geoms: np.ndarray,
+    twin: Path,
+    crs: str,
+    heights: HeightModel,
+    params: ExportParams,
+) -> ExportResult:
+    n = len(frame)
+    flags = [attrs.upstream_flags(v) for v in frame.get("flags", pd.Series([None] * n)).tolist()]
+    parts, repaired, skipped = repair_footprints(geoms, params.min_area_m2)
+    for i in np.flatnonzero(repaired):
+        _flag(flags, int(i), "geometry_repaired", "invalid footprint repaired (make_valid)")
+    for i in np.flatnonzero(skipped):
+        _flag(
+            flags,
+            int(i),
+            "geometry_skipped",
+            f"no polygon of at least {params.min_area_m2} m2; not meshed, geometry null",
+        )
+    footprint = np.array(
+        [shapely.MultiPolygon(p) if len(p) > 1 else (p[0] if p else None) for p in parts],
+        dtype=object,
+    )
+    ground = attrs.column(frame, "ground_z")
+    height = attrs.column(frame, "height")
+    roof = ground + height
+    has_height = np.isfinite(ground) & np.isfinite(height) & (height > 0)
+    for i in np.flatnonzero(~has_height & ~skipped):
+        _flag(flags, int(i), "no_height", "ground_z or height missing; footprint only")
+
+    scheme = TileScheme(params.tile_size_m, params.tile_origin)
+    tile_of = np.full(n, None, dtype=object)
+    placed = ~skipped
+    if placed.any():
+        tile_of[placed] = scheme.assign(footprint[placed])
+
+    roof_parts_col = frame["roof_parts"].tolist() if "roof_parts" in frame.columns else [None] * n
+    lod = np.full(n, None, dtype=object)
+    meshed = np.zeros(n, dtype=bool)
+    roof_type, match, record = (
+        attrs.text(frame, "roof_type"),
+        attrs.text(frame, "match"),
+        attrs.text(frame, "record_id"),
+    )
+    (twin / "tiles").mkdir(parents=True, exist_ok=True)
+    contents: list[TileContent] = []
+    entries: list[TileEntry] = []
+    glbs: list[Path] = []
+    tile_geojsons: list[Path] = []
+    pending_geojson: list[tuple[str, np.ndarray]] = []
+    mesh_failed = 0
+    tile_ids = sorted(
+        {t for t in tile_of if t is not None}, key=lambda s: tuple(map(int, s.split("_")))
+    )
+    for tid in tile_ids:
+        members = np.flatnonzero(tile_of == tid)
+        col, row = map(int, tid.split("_"))
+        mesh_members = members[has_height[members]]
+        content, origin, glb_ref = None, None, None
+        if len(mesh_members):
+            blocks: list[Block] = []
+            for k, i in enumerate(mesh_members):
+                b, level = _blocks_of(
+                    int(i),
+                    parts[i],
+                    ground[i],
+                    roof[i],
+                    attrs.parts(roof_parts_col[i]),
+                    params,
+                    flags,
+                    k,
+                )
+                blocks.extend(b)
+                lod[i] = level
+            frame_t = _tile_frame(footprint[mesh_members], ground[mesh_members], crs, heights)
+            mesh, failed = build_mesh(blocks, crs, heights, frame_t)
+            for k in {blocks[j].feature for j in failed}:
+                _flag(
+                    flags,
+                    int(mesh_members[k]),
+                    "mesh_failed",
+                    "a footprint part could not be triangulated; part left out",
+                )
+            present = np.unique(mesh.feature_ids)
+            meshed[mesh_members[present]] = True
+            lod[mesh_members[np.setdiff1d(np.arange(len(mesh_members)), present)]] = None
+            mesh_failed += len(mesh_members) - len(present)
+            if not mesh.empty:
+                # Feature ids = rows of the property table: renumber densely over meshed ones.
+                mesh.feature_ids = np.searchsorted(present, mesh.feature_ids)
+                rows = mesh_members[present]
+                table = attrs.table(
+                    rows, frame, ground, height, roof, roof_type, lod, match, record, flags
+                )
+                data = glb_bytes(
+                    mesh,
+                    table,
+                    frame_t,
+                    tile_id=tid,
+                    extras={"working_crs": _crs_label(crs), "heights_in_ecef": heights.in_ecef},
+                )
+                path = twin / "tiles" / f"{tid}.glb"
+                write_bytes_atomic(path, data)
+                glbs.append(path)
+                glb_ref = attrs.fileref(twin, path, data)
+                pos32 = mesh.positions.astype(np.float32)
+                # Bounds of what the GLB really holds (float32, through the y-up round trip).
+                content = TileContent(
+                    tid,
+                    f"tiles/{tid}.glb",
+                    frame_t,
+                    pos32.min(0).astype(float),
+                    pos32.max(0).astype(float),
+                    len(rows),
+                )
+                contents.append(content)
+                origin = LocalOrigin(
+                    longitude=frame_t.lon,
+                    latitude=frame_t.lat,
+                    height=frame_t.h,
+                    transform=frame_t.transform(),
+                )
+        pending_geojson.append((tid, members))
+        entries.append(
+            TileEntry(
+                id=tid,
+                column=col,
+                row=row,
+                bounds_working=scheme.bounds(col, row),
+                bounds_wgs84=None,
+                origin=origin,
+                glb=glb_ref,
+                geojson=None,
+                building_count=len(members),
+                mesh_count=content.building_count if content else 0,
+            )
+        )
+
+    # GeoJSON after meshing: flags and lod are final.
+    frame = frame.copy()
+    frame["flags"] = flags
+    frame["tile"] = list(tile_of)
+    frame["lod"] = list(lod)
+    for name in ("ground_z", "height"):
+        if name not in frame.columns:
+            frame[name] = np.nan
+    columns = ["id"] + [c for c in frame.columns if c != "id"]
+    lonlat = gj.to_lonlat(footprint, crs, params.coordinate_decimals)
+    feats = gj.features(frame, lonlat, columns, params.attribute_decimals)
+    for entry, (tid, members) in zip(entries, pending_geojson, strict=True):
+        valid = [g for g in lonlat[members] if g is not None]
+        if valid:
+            entry.bounds_wgs84 = tuple(float(v) for v in shapely.total_bounds(np.asarray(valid)))
+        if params.per_tile_geojson:
+            data = gj.collection_bytes([feats[i] for i in members], lonlat[members], f"tile {tid}")
+            path = twin / "tiles" / f"{tid}.geojson"
+            write_bytes_atomic(path, data)
+            tile_geojsons.append(path)
+            entry.geojson = attrs.fileref(twin, path, data)
+    all_path = twin / "buildings.geojson"
+    all_data = gj.collection_bytes(feats, lonlat, "buildings")
+    write_bytes_atomic(all_path, all_data)
+
+    twin_props = {
+        "twin_version": params.twin_version,
+        "working_crs": _crs_label(crs),
+        "vertical_datum": heights.vertical_datum or "",
+        "geoid_model": heights.geoid_model or "",
+        "heights_in_ecef": heights.in_ecef,
+    }
+    fallback = None
+    if not contents and placed.any():
+        b = shapely.total_bounds(np.asarray([g for g in lonlat if g is not None]))
+        fallback = np.array([[b[0], b[1], 0.0], [b[2], b[3], 0.0]])
+    root_ge = params.root_geometric_error_m
+    tileset = build_tileset(
+        contents,
+        twin_properties=twin_props,
+        root_geometric_error=params.tile_size_m / 2 if root_ge is None else root_ge,
+        tileset_version=params.twin_version,
+        fallback_llh=fallback,
+    )
+    ts_path = twin / "tileset.json"
+    ts_data = (json.dumps(tileset, indent=1, allow_nan=False) + "\n").encode()
+    write_bytes_atomic(ts_path, ts_data)
+
+    counts = Counts(
+        buildings=n,
+        meshed=int(meshed.sum()),
+        lod13=int(np.sum(lod == "1.3")),
+        without_height=int(np.sum(~has_height & ~skipped)),
+        geometry_repaired=int(repaired.sum()),
+        geometry_skipped=int(skipped.sum()),
+        mesh_failed=mesh_failed,
+        tiles=len(entries),
+        glbs=len(glbs),
+    )
+    gpath = heights.geoid_path
+    index = TwinIndex(
+        twin_version=params.twin_version,
+        created=datetime.now(UTC).isoformat(timespec="seconds"),
+        working_crs=_crs_label(crs),
+        heights=HeightsInfo(
+            vertical_datum=heights.vertical_datum,
+            input_reference=heights.input_ref,
+            in_ecef=heights.in_ecef,
+            geoid_model=heights.geoid_model,
+            geoid_grid=gpath.name if gpath else None,
+            geoid_grid_sha256=attrs.sha256_file(gpath) if gpath else None,
+        ),
+        tile_scheme=TileSchemeInfo(tile_size_m=params.tile_size_m, origin=params.tile_origin),
+        buildings_geojson=attrs.fileref(twin, all_path, all_data),
+        tileset=attrs.fileref(twin, ts_path, ts_data),
+        counts=counts,
+        tiles=entries,
+    )
+    idx_path = twin / "index.json"
+    write_bytes_atomic(idx_path, (index.model_dump_json(indent=2) + "\n").encode())
+    return ExportResult(
+        twin_dir=twin,
+        buildings_geojson=all_path,
+        tileset=ts_path,
+        index=idx_path,
+        glbs=glbs,
+        tile_geojsons=tile_geojsons,
+        counts=counts.model_dump(),
+        heights_in_ecef=heights.in_ecef,
+        geoid_model=heights.geoid_model,
+    )
+
+
+def _tile_frame(
+    footprints: np.ndarray, ground: np.ndarray, crs: str, heights: HeightModel
+) -> TileFrame:
+    """ENU origin: centre of the tile's footprints, at the lowest ground (ellipsoidal)."""
+    b = shapely.total_bounds(footprints)
+    lon, lat = lonlat_of(crs, [(b[0] + b[2]) / 2], [(b[1] + b[3]) / 2])
+    h = heights.to_ellipsoidal(lon, lat, [float(np.min(ground))])
+    return TileFrame(float(lon[0]), float(lat[0]), round(float(h[0]), 3))

@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Train the bundled segmentation model(s) into pipeline/models/ (make train-model).
+# Needs the train extra: pip install torch==2.13.0 (plus onnx for the export).
+# Reproducible: sample seeds, patch/torch seed and epochs are fixed here and recorded in the card.
+# Training seeds are 1000+ and validation seeds 1900+; evaluation seeds 1-5 are never used.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-python}
+CACHE=${TWIN_TRAIN_CACHE:-/tmp/twin-train-cache}
+"$PY" -m pipeline.segmentation.train --name building-rgbn-unet8 --version 1.0.0 \
+  --channels red,green,blue,ndsm --gsd-m 0.25 --width 8 \
+  --train-seeds 1000-1039 --val-seeds 1900-1901 --extent-m 200 \
+  --epochs 8 --patches 320 --patch-px 192 --batch 8 --lr 3e-3 --seed 0 --cache "$CACHE"
