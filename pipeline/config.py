@@ -25,6 +25,7 @@ from pydantic import (
 
 from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
 from pipeline.errors import WorkflowError
+from pipeline.export.params import ExportParams
 from pipeline.heights.params import HeightsParams
 from pipeline.pointcloud.params import PointCloudParams
 from pipeline.types import VerticalUnit
@@ -152,6 +153,7 @@ class StagesConfig(StrictModel):
     ingest: IngestParams = IngestParams()
     heights: HeightsParams = Field(default_factory=HeightsParams)
     crosscheck: CrosscheckParams = Field(default_factory=CrosscheckParams)
+    export: ExportParams = Field(default_factory=ExportParams)
 
 
 class Workflow(StrictModel):

@@ -118,6 +118,7 @@ def test_workflow_yaml(sample: SamplePaths) -> None:
             "records": "records.geojson",
         },
         "tiling": {"tile_size_m": 80.0, "overlap_m": 8.0},
+        "stages": {"export": {"geoid_grid": "egm96_15.gtx"}},
         "output": "out",
     }
 

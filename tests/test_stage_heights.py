@@ -87,3 +87,29 @@ def test_crosscheck_stage_after_heights(sample, tmp_path: Path) -> None:
     # Buildings the records lack (injected "missing") come out as `new`, with true outlines.
     assert {f"t{b}" for b in missing_truth} <= new
     assert sum(report["detection_counts"].values()) >= len(buildings)
+
+
+def test_full_chain_to_twin_tiles(sample, tmp_path: Path) -> None:
+    import json
+
+    from pipeline.stages.crosscheck import CrosscheckStage
+    from pipeline.stages.export import ExportStage
+
+    stages = [*_stages(sample), CrosscheckStage(), ExportStage()]
+    res = run_workflow(sample.workflow, RunOptions(out=tmp_path / "x", workers=2), stages=stages)
+    m = res.manifest
+    index = json.loads((res.out_dir / m.artifacts["twin_index"]).read_text())
+    tileset = json.loads((res.out_dir / m.artifacts["tileset"]).read_text())
+    geojson = json.loads((res.out_dir / m.artifacts["buildings_geojson"]).read_text())
+    buildings = read_layer(res.out_dir / m.artifacts["buildings"], "buildings")
+    assert {f["properties"]["id"] for f in geojson["features"]} == set(buildings["id"])
+    assert tileset["asset"]["version"] == "1.1"
+    assert sum(t["building_count"] for t in index["tiles"]) == len(buildings)
+    # Every GLB the index names exists, and the export task cached all of them.
+    again = run_workflow(sample.workflow, RunOptions(out=tmp_path / "x", workers=2), stages=stages)
+    assert all(s.tasks_executed == 0 for s in again.manifest.stages)
+    glb = next(res.out_dir.glob("twin/**/*.glb"))
+    glb.unlink()
+    third = run_workflow(sample.workflow, RunOptions(out=tmp_path / "x", workers=2), stages=stages)
+    assert {s.name: s.tasks_executed for s in third.manifest.stages}["export"] == 1
+    assert glb.is_file()

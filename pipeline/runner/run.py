@@ -159,7 +159,12 @@ def _run_locked(
         return produced[key] if key in produced else memo.sha256(path)
 
     ctx = StageContext(
-        workflow=workflow, out_dir=out_dir, survey=survey, artifacts={}, checksum=checksum
+        workflow=workflow,
+        workflow_path=Path(manifest.workflow_path),
+        out_dir=out_dir,
+        survey=survey,
+        artifacts={},
+        checksum=checksum,
     )
     with DaskExecutor(scheduler=options.scheduler, workers=options.workers) as executor:
         for stage in ordered[: last + 1]:

@@ -22,6 +22,7 @@ class StageContext:
     """What a stage may read: the workflow, the prepared survey, earlier artefacts."""
 
     workflow: Workflow
+    workflow_path: Path
     out_dir: Path
     survey: Any  # pipeline.stages.ingest.Survey; typed loosely to keep the runner stage-agnostic
     artifacts: dict[str, str]  # role -> path relative to OUT

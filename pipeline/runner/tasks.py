@@ -56,12 +56,17 @@ class TaskResult:
 def execute_task(
     func: TaskFunc, kwargs: Mapping[str, Any], out_dir: str, outputs: tuple[str, ...]
 ) -> tuple[dict[str, str], dict[str, Any]]:
-    """Run one task on a worker; return the outputs' checksums and the task's payload."""
-    payload = func(**kwargs) or {}
+    """Run one task on a worker; return the outputs' checksums and the task's payload.
+
+    A task whose file set is only known once it ran (the twin's tiles) lists the extra files,
+    relative to OUT, under the payload key ``_outputs``; they are checksummed and cached too.
+    """
+    payload = dict(func(**kwargs) or {})
+    extra = payload.pop("_outputs", [])
     sums: dict[str, str] = {}
-    for rel in outputs:
+    for rel in dict.fromkeys([*outputs, *extra]):
         path = Path(out_dir) / rel
         if not path.is_file():
             raise StageError(f"task {func.__name__} did not write its output {rel}")
         sums[rel] = sha256_file(path)
-    return sums, dict(payload)
+    return sums, payload

@@ -148,6 +148,11 @@ def _workflow_text(seed: int, extent_m: float) -> str:
         "tiling:\n"
         f"  tile_size_m: {tile!r}\n"
         "  overlap_m: 8.0\n"
+        "stages:\n"
+        "  export:\n"
+        "    # Heights are orthometric; the 3D tiles need ellipsoidal ones. EGM96 from PROJ's\n"
+        "    # search path (Debian package proj-data) stands in for the Korean geoid model.\n"
+        "    geoid_grid: egm96_15.gtx\n"
         "output: out\n"
     )
 

@@ -10,30 +10,18 @@ published unchanged and no report is written.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from typing import Any
-
-import geopandas as gpd
 
 from pipeline.config import Workflow
 from pipeline.crosscheck import CrosscheckParams, RecordsMapping, crosscheck, read_records
 from pipeline.crosscheck.report import write_report
-from pipeline.io.vector import read_layer, write_gpkg
+from pipeline.io.vector import decode_nested, encode_nested, read_layer, write_gpkg
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 
 BUILDINGS = "buildings.gpkg"
 REPORT = "reports/crosscheck.json"
-
-
-def _jsonable(frame: gpd.GeoDataFrame) -> gpd.GeoDataFrame:
-    """Lists (record_ids, detection_ids) become JSON text: GeoPackage columns are scalar."""
-    out = frame.copy()
-    for col in out.columns:
-        if col != "geometry" and out[col].map(lambda v: isinstance(v, list | tuple)).any():
-            out[col] = out[col].map(lambda v: json.dumps(list(v)) if v is not None else None)
-    return out
 
 
 def crosscheck_task(
@@ -48,7 +36,7 @@ def crosscheck_task(
     report_path: str,
 ) -> dict[str, Any]:
     """Task: classify every building and record; write the layers and the report."""
-    detections = read_layer(buildings, "buildings")
+    detections = decode_nested(read_layer(buildings, "buildings"))
     if records is None:
         write_gpkg({"buildings": detections}, out_path)
         return {}
@@ -63,7 +51,7 @@ def crosscheck_task(
         mapping=RecordsMapping.model_validate(dict(mapping)),
     )
     write_gpkg(
-        {"buildings": _jsonable(result.buildings), "records": _jsonable(result.records)},
+        {"buildings": encode_nested(result.buildings), "records": encode_nested(result.records)},
         out_path,
     )
     write_report(result.report, report_path)

@@ -59,6 +59,15 @@ class Survey:
             files += [("point_cloud", Path(f.path)) for f in self.point_cloud.files]
         return files + list(self.other_inputs.items())
 
+    @property
+    def vertical_datum(self) -> str | None:
+        """Vertical CRS of the elevations: the workflow's compound CRS, else the inputs'."""
+        verticals = [self.declared_vertical_crs] if self.declared_vertical_crs else []
+        verticals += [i.vertical_crs for i in self.rasters.values() if i.vertical_crs]
+        if self.point_cloud is not None and self.point_cloud.vertical_crs:
+            verticals.append(self.point_cloud.vertical_crs)
+        return verticals[0] if verticals else None
+
     def describe(self, manifest: Manifest) -> None:
         """Fill the manifest fields known before any work."""
         manifest.rasters = [
@@ -81,11 +90,7 @@ class Survey:
         crs = ProjCRS.from_wkt(self.grid.crs)
         epsg = crs.to_epsg()
         manifest.working_crs = f"EPSG:{epsg}" if epsg else crs.name
-        verticals = [self.declared_vertical_crs] if self.declared_vertical_crs else []
-        verticals += [i.vertical_crs for i in self.rasters.values() if i.vertical_crs]
-        if self.point_cloud is not None and self.point_cloud.vertical_crs:
-            verticals.append(self.point_cloud.vertical_crs)
-        manifest.vertical_datum = verticals[0] if verticals else None
+        manifest.vertical_datum = self.vertical_datum
         manifest.grid = GridRecord(
             crs_wkt=self.grid.crs,
             transform=tuple(self.grid.transform)[:6],  # type: ignore[arg-type]
