@@ -254,3 +254,15 @@ def test_integer_dsm_with_scale_offset_and_16_bit_orthophoto(tmp_path: Path) -> 
     valid = ortho[3] == 255
     assert ortho.dtype == np.uint8 and valid.mean() > 0.99
     assert np.abs(ortho[:3][:, valid] - expect[:, valid]).max() <= 1.5
+
+
+def test_cog_overviews_are_nodata_aware_averages(tmp_path: Path) -> None:
+    wf = make_survey(tmp_path, stages={"ingest": {"chunk_size_px": 64, "cog_blocksize_px": 128}})
+    out = run_workflow(wf, OPTS).out_dir
+    with rasterio.open(out / "rasters/dsm.tif") as dsm:
+        assert dsm.overviews(1) == [2]
+        full = dsm.read(1, masked=True)
+        ovr = dsm.read(1, out_shape=(100, 120), masked=True)
+    expect = full.reshape(100, 2, 120, 2).mean(axis=(1, 3))  # masked mean: nodata ignored
+    assert np.array_equal(np.ma.getmaskarray(ovr), np.ma.getmaskarray(expect))
+    np.testing.assert_allclose(ovr.compressed(), expect.compressed(), atol=1e-4)

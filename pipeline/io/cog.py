@@ -12,9 +12,10 @@ import rasterio.shutil
 from affine import Affine
 
 from pipeline.io.atomic import atomic_path
+from pipeline.io.overviews import Resample, build_level, level_sizes
 
 #: GDAL settings for workers: a bounded block cache keeps memory independent of survey size.
-GDAL_ENV = {"GDAL_CACHEMAX": 64, "GDAL_NUM_THREADS": 1}
+GDAL_ENV = {"GDAL_CACHEMAX": 64, "GDAL_NUM_THREADS": 1, "GDAL_MAX_DATASET_POOL_SIZE": 16}
 
 _GDAL_TYPES = {"uint8": "Byte", "float32": "Float32", "uint16": "UInt16", "int16": "Int16"}
 
@@ -66,6 +67,7 @@ def _vrt_xml(
     bands: int,
     nodata: float | None,
     alpha: bool,
+    overviews: Sequence[Path] = (),
 ) -> str:
     gt = (transform.c, transform.a, transform.b, transform.f, transform.d, transform.e)
     parts = [
@@ -88,6 +90,13 @@ def _vrt_xml(
                 f'<DstRect xOff="{col}" yOff="{row}" xSize="{w}" ySize="{h}"/>'
                 "</SimpleSource>"
             )
+        for ovr in overviews:
+            parts.append(
+                "<Overview>"
+                f'<SourceFilename relativeToVRT="0">{escape(str(ovr))}</SourceFilename>'
+                f"<SourceBand>{b}</SourceBand>"
+                "</Overview>"
+            )
         parts.append("</VRTRasterBand>")
     parts.append("</VRTDataset>")
     return "\n".join(parts)
@@ -105,31 +114,38 @@ def mosaic_to_cog(
     bands: int,
     nodata: float | None,
     alpha: bool = False,
+    resample: Resample = "average",
     compression: str = "deflate",
     blocksize: int = 512,
 ) -> None:
     """Assemble non-overlapping chunk GeoTIFFs into one COG at ``out_path``, atomically.
 
     ``chunks`` pairs each file with its (col_off, row_off, width, height) in the full grid.
-    GDAL streams the VRT into the COG driver block by block, so memory is bounded by
-    GDAL_CACHEMAX, not by the grid size.
+    The full resolution streams from a VRT of the chunks; overviews (``resample``: average or
+    nearest for categorical layers) are built level by level in bounded windows
+    (:mod:`pipeline.io.overviews`) and handed to the COG driver as the VRT's own overviews.
+    Memory depends on the block and window sizes and GDAL_CACHEMAX, not on the grid size.
     """
-    xml = _vrt_xml(
-        chunks,
-        crs_wkt=crs_wkt,
-        transform=transform,
-        width=width,
-        height=height,
-        dtype=dtype,
-        bands=bands,
-        nodata=nodata,
-        alpha=alpha,
+    common = dict(
+        crs_wkt=crs_wkt, transform=transform, dtype=dtype, bands=bands, nodata=nodata, alpha=alpha
     )
     with atomic_path(out_path) as tmp:
-        vrt = tmp.with_suffix(".vrt")
-        vrt.write_text(xml)
+        base = tmp.with_suffix(".vrt")
+        levels = [
+            tmp.with_name(f"{tmp.stem}.ovr{k}.tif")
+            for k in range(1, len(level_sizes(width, height, min_px=blocksize)) + 1)
+        ]
+        vrt = tmp.with_name(f"{tmp.stem}.full.vrt")
         try:
             with rasterio.Env(**GDAL_ENV):
+                base.write_text(_vrt_xml(chunks, width=width, height=height, **common))
+                previous = base
+                for level in levels:
+                    build_level(previous, level, nodata=nodata, alpha=alpha, resample=resample)
+                    previous = level
+                vrt.write_text(
+                    _vrt_xml(chunks, width=width, height=height, overviews=levels, **common)
+                )
                 rasterio.shutil.copy(
                     vrt,
                     tmp,
@@ -137,10 +153,10 @@ def mosaic_to_cog(
                     COMPRESS=compression.upper(),
                     PREDICTOR="YES",
                     BLOCKSIZE=blocksize,
-                    OVERVIEWS="AUTO",
-                    RESAMPLING="AVERAGE",
+                    OVERVIEWS="FORCE_USE_EXISTING",
                     BIGTIFF="IF_SAFER",
                     NUM_THREADS=1,
                 )
         finally:
-            vrt.unlink(missing_ok=True)
+            for p in (base, vrt, *levels):
+                p.unlink(missing_ok=True)

@@ -194,7 +194,9 @@ def inspect_raster(
         Wrong band layout or data type, all nodata, rotated grid, or elevations whose unit is
         unknown and cannot be metres.
     """
-    with _open(path) as src:
+    # A small block cache: the decimated preview reads every block once, and GDAL's default
+    # cache (5% of RAM) would otherwise grow with the raster's size.
+    with rasterio.Env(GDAL_CACHEMAX=64), _open(path) as src:
         crs = _crs_of(src, path, role)
         if src.transform.b != 0 or src.transform.d != 0:
             raise InputDataError("rotated or sheared geotransform; expected north-up", path=path)

@@ -52,6 +52,9 @@ __all__ = ["LAYERS", "IngestStage", "Survey", "prepare_survey"]
 #: Chunk files are read once, by the COG step: compress them fast (zstd level 1).
 INTERMEDIATE: dict[str, Any] = {"compression": "zstd", "compression_level": 1}
 
+#: Layers whose overviews take a value, not an average.
+CATEGORICAL = frozenset({"classes", "dtm_interpolated"})
+
 #: Output layers: role -> (file under OUT, bands, dtype, nodata).
 LAYERS: dict[str, tuple[str, int, str, float | None]] = {
     "ortho": ("rasters/ortho.tif", 4, "uint8", None),
@@ -208,6 +211,7 @@ def ingest_mosaic(
         bands=bands,
         nodata=nodata,
         alpha=layer == "ortho",
+        resample="nearest" if layer in CATEGORICAL else "average",
         compression=params["compression"],
         blocksize=params["cog_blocksize_px"],
     )
