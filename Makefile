@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 DEMO   ?= demo
 
-.PHONY: demo test lint schemas bench clean system-deps
+.PHONY: demo test lint schemas bench clean system-deps train-model
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +37,11 @@ test: system-deps $(VENV)/.installed tools/node/node_modules/.package-lock.json
 	$(BIN)/twin schema --check
 	$(MAKE) lint
 	$(BIN)/python -m pytest -q
+
+# Retrain the bundled segmentation model (PyTorch from the train extra; see docs/segmentation.md).
+train-model: $(VENV)/.installed
+	$(BIN)/pip install -q -e '.[train]'
+	PYTHON=$(BIN)/python bash scripts/train_model.sh
 
 bench: $(VENV)/.installed
 	$(BIN)/python bench/run.py --extents 200,400,800 --gsd 0.1

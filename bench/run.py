@@ -2,7 +2,7 @@
 
 For each extent it writes a sample (``twin sample``), then in the same run measures
 
-* ``twin run`` (windowed ingest on a local dask cluster), and
+* ``twin run --stages ingest`` (windowed ingest on a local dask cluster), and
 * the alternative a user would otherwise write: read each raster whole, warp it onto the grid
   in memory with ``rasterio.warp.reproject``, subtract, and write COGs from memory,
 
@@ -93,6 +93,8 @@ def main() -> None:
                             str(wf),
                             "--workers",
                             str(args.workers),
+                            "--stages",
+                            "ingest",  # the in-memory alternative does ingest only
                             "--log-level",
                             "WARNING",
                         ]

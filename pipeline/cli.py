@@ -177,6 +177,55 @@ def _cmd_schema(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _add_eval(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "eval",
+        parents=[common_options()],
+        help="score a run's building footprints against truth footprints or a class raster",
+        description="Pixel IoU, object precision/recall/F1 at an IoU threshold, boundary error "
+        "and (when both sides have heights) height errors of OUT/buildings.gpkg against "
+        "--truth (footprints in any OGR source, or a class raster). JSON on stdout or --json.",
+        epilog=_examples("""
+            twin eval demo/out --truth demo/truth/buildings.geojson
+            twin eval out/montpellier --truth out/montpellier/rasters/classes.tif --json e.json
+        """),
+        formatter_class=_formatter,
+    )
+    p.add_argument("out", type=Path, help="output folder of a run (OUT)")
+    p.add_argument("--truth", type=Path, required=True, help="truth footprints or class raster")
+    p.add_argument("--json", type=Path, help="write the report here instead of stdout")
+    p.add_argument("--building-class", type=int, default=6, help="class raster value (ASPRS 6)")
+    p.add_argument("--iou", type=float, default=0.5, help="object match threshold (0.5)")
+    p.add_argument("--min-area-m2", type=float, default=0.0, help="ignore smaller objects")
+    p.set_defaults(func=_cmd_eval)
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from pipeline.evaluation import evaluate_output, write_report
+    from pipeline.manifest import Manifest
+
+    if not (args.out / "manifest.json").is_file():
+        raise UserInputError("not a twin output folder (no manifest.json)", path=args.out)
+    if not args.truth.exists():
+        raise UserInputError("truth file not found", path=args.truth, field="--truth")
+    manifest = Manifest.read(args.out)
+    gsd = manifest.grid.resolution_m if manifest.grid else 0.1
+    report = evaluate_output(
+        args.out,
+        args.truth,
+        building_class=args.building_class,
+        gsd_m=gsd,
+        iou_threshold=args.iou,
+        min_area_m2=args.min_area_m2,
+    )
+    if args.json:
+        write_report(report, args.json)
+        print(f"evaluation written to {args.json}")
+    else:
+        print(report.model_dump_json(indent=2))
+    return EXIT_OK
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="twin",
@@ -197,6 +246,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run(sub)
     _add_sample(sub)
     _add_schema(sub)
+    _add_eval(sub)
     try:
         from pipeline.ar.cli import register as register_ar
     except ImportError:  # the AR module is optional at import time of the CLI

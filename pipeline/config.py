@@ -28,6 +28,7 @@ from pipeline.errors import WorkflowError
 from pipeline.export.params import ExportParams
 from pipeline.heights.params import HeightsParams
 from pipeline.pointcloud.params import PointCloudParams
+from pipeline.segmentation.params import SegmentParams
 from pipeline.types import VerticalUnit
 
 _ENV_REF = re.compile(r"\$\{(?P<name>[A-Za-z_][A-Za-z0-9_]*)(?::-(?P<default>[^}]*))?\}")
@@ -147,10 +148,27 @@ class IngestParams(StrictModel):
     )
 
 
+class SegmentStageParams(SegmentParams):
+    """Parameters of the ``segment`` stage: the model and the tile margin, then fusion etc."""
+
+    model: str = Field(
+        "building-rgbn-unet8",
+        description="Bundled model name or path to an .onnx (or a rule card); surveys without "
+        "imagery fall back to `fallback_model`.",
+    )
+    overlap_m: float = Field(
+        32.0, ge=0, description="Tile margin, metres: the largest building's reach plus context."
+    )
+
+    def library_params(self) -> SegmentParams:
+        return SegmentParams.model_validate(self.model_dump(exclude={"model", "overlap_m"}))
+
+
 class StagesConfig(StrictModel):
     """Per-stage parameters, one sub-model per stage."""
 
     ingest: IngestParams = IngestParams()
+    segment: SegmentStageParams = Field(default_factory=SegmentStageParams)
     heights: HeightsParams = Field(default_factory=HeightsParams)
     crosscheck: CrosscheckParams = Field(default_factory=CrosscheckParams)
     export: ExportParams = Field(default_factory=ExportParams)

@@ -24,6 +24,7 @@ ArtifactRole = Literal[
     "classes",
     "tiles",
     "buildings",
+    "building_probability",
     "buildings_geojson",
     "twin_index",
     "tileset",

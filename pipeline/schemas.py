@@ -46,12 +46,24 @@ def _registry() -> dict[str, Callable[[], type[BaseModel]]]:
 
         return TwinIndex
 
+    def model_card() -> type[BaseModel]:
+        from pipeline.segmentation.card import ModelCard
+
+        return ModelCard
+
+    def eval_report() -> type[BaseModel]:
+        from pipeline.evaluation.report import EvalReport
+
+        return EvalReport
+
     models: dict[str, Callable[[], type[BaseModel]]] = {
         "workflow.schema.json": workflow,
         "manifest.schema.json": manifest,
         "building-heights.schema.json": building_heights,
         "crosscheck-report.schema.json": crosscheck_report,
         "twin-index.schema.json": twin_index,
+        "model-card.schema.json": model_card,
+        "eval-report.schema.json": eval_report,
     }
     try:
         from pipeline.ar import models as ar_models

@@ -84,7 +84,10 @@ def make_survey(
         "inputs": {"orthophoto": "odm_orthophoto.tif", "dsm": "dsm.tif", "dtm": "dtm.tif"},
         "grid": {"resolution_m": res},
         "tiling": {"tile_size_m": tile_size_m, "overlap_m": 4.0},
-        "stages": {"ingest": {"chunk_size_px": chunk_size_px}},
+        "stages": {
+            "ingest": {"chunk_size_px": chunk_size_px},
+            "export": {"geoid_grid": "egm96_15.gtx"},
+        },
         "output": "out",
     }
     wf.update(workflow_extra)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -23,6 +24,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+#: Fixed creation time for the twin index, so two runs are byte-identical (reproducible builds).
+EPOCH = {"SOURCE_DATE_EPOCH": "1700000000"}
+
+
 @pytest.fixture()
 def cluster():
     dask = shutil.which("dask", path=str(Path(sys.executable).parent)) or shutil.which("dask")
@@ -41,6 +46,7 @@ def cluster():
             [dask, "worker", address, "--nthreads", "1", "--no-dashboard", "--name", f"w{i}"],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            env={**os.environ, **EPOCH},
         )
         for i in range(2)
     ]
@@ -61,8 +67,10 @@ def cluster():
 
 
 @pytest.mark.slow
-def test_cluster_run_equals_local_run(tmp_path: Path, cluster) -> None:
+def test_cluster_run_equals_local_run(tmp_path: Path, cluster, monkeypatch) -> None:
     address, client = cluster
+    for key, value in EPOCH.items():
+        monkeypatch.setenv(key, value)
     wf = make_survey(tmp_path / "s")
     local = run_workflow(wf, RunOptions(out=tmp_path / "local", workers=1))
     t0 = time.monotonic()
@@ -74,7 +82,10 @@ def test_cluster_run_equals_local_run(tmp_path: Path, cluster) -> None:
     who = client.run(lambda: __import__("os").getpid())
     assert len(who) == 2
     m = Manifest.read(dist.out_dir)
-    assert sum(s.tasks_executed for s in m.stages) == 21
+    assert [s.name for s in m.stages] == [s.name for s in local.manifest.stages]
+    assert sum(s.tasks_executed for s in m.stages) == sum(
+        s.tasks_executed for s in local.manifest.stages
+    )
 
 
 def test_unreachable_scheduler_is_a_user_error(tmp_path: Path) -> None:

@@ -19,7 +19,7 @@ from pipeline.errors import CRSError, InputDataError, InputIOError
 from pipeline.runner import RunOptions, run_workflow
 from pipeline.stages.survey import prepare_survey
 
-OPTS = RunOptions(workers=1)
+OPTS = RunOptions(workers=1, stages="ingest")
 
 
 def test_layers_are_cogs_on_the_working_grid_with_ndsm(tmp_path: Path) -> None:
@@ -140,7 +140,7 @@ def test_vertical_unit_is_read_from_a_compound_crs(tmp_path: Path) -> None:
 
 
 def _bad(tmp_path: Path, capsys: pytest.CaptureFixture[str], wf: Path) -> str:
-    code = main(["run", str(wf), "--workers", "1"])
+    code = main(["run", str(wf), "--workers", "1", "--stages", "ingest"])
     err = capsys.readouterr().err.strip()
     assert code == 2
     assert len(err.splitlines()) == 1, err

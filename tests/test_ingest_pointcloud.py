@@ -52,7 +52,7 @@ def _lidar_survey(
 
 def test_point_cloud_survey_gives_every_layer(tmp_path: Path) -> None:
     wf = _lidar_survey(tmp_path / "s")
-    res = run_workflow(wf, RunOptions(workers=2))
+    res = run_workflow(wf, RunOptions(workers=2, stages="ingest"))
     m = res.manifest
     assert set(m.artifacts) >= {"ortho", "dsm", "dtm", "ndsm", "dtm_interpolated", "classes"}
     assert m.working_crs == "EPSG:2154"
@@ -75,8 +75,12 @@ def test_point_cloud_survey_gives_every_layer(tmp_path: Path) -> None:
 
 
 def test_result_does_not_depend_on_the_chunking(tmp_path: Path) -> None:
-    a = run_workflow(_lidar_survey(tmp_path / "a", chunk_px=64), RunOptions(workers=2))
-    b = run_workflow(_lidar_survey(tmp_path / "b", chunk_px=1024), RunOptions(workers=2))
+    a = run_workflow(
+        _lidar_survey(tmp_path / "a", chunk_px=64), RunOptions(workers=2, stages="ingest")
+    )
+    b = run_workflow(
+        _lidar_survey(tmp_path / "b", chunk_px=1024), RunOptions(workers=2, stages="ingest")
+    )
     for layer in ("dsm", "classes", "ortho"):
         with (
             rasterio.open(a.out_dir / a.manifest.artifacts[layer]) as ra,
@@ -92,7 +96,7 @@ def test_result_does_not_depend_on_the_chunking(tmp_path: Path) -> None:
 
 def test_geotiff_layers_win_over_the_point_cloud(tmp_path: Path) -> None:
     wf = _lidar_survey(tmp_path / "s")
-    out = run_workflow(wf, RunOptions(workers=1)).out_dir
+    out = run_workflow(wf, RunOptions(workers=1, stages="ingest")).out_dir
     # Reuse the lidar DTM as a "GeoTIFF DTM" shifted by 1 m: the mixed survey must take it.
     with rasterio.open(out / "rasters/dtm.tif") as src:
         profile = src.profile | {"driver": "GTiff"}
@@ -104,7 +108,7 @@ def test_geotiff_layers_win_over_the_point_cloud(tmp_path: Path) -> None:
     doc["inputs"]["dtm"] = "dtm.tif"
     doc["output"] = "mixed"
     wf.write_text(yaml.safe_dump(doc))
-    m = run_workflow(wf, RunOptions(workers=1)).manifest
+    m = run_workflow(wf, RunOptions(workers=1, stages="ingest")).manifest
     assert "dtm_interpolated" not in m.artifacts  # the DTM is not ours to flag
     with rasterio.open(tmp_path / "s/mixed/rasters/dtm.tif") as mixed:
         np.testing.assert_allclose(mixed.read(1), data, atol=1e-4)
@@ -112,7 +116,7 @@ def test_geotiff_layers_win_over_the_point_cloud(tmp_path: Path) -> None:
 
 def test_laz_without_crs_and_no_crs_in_workflow(tmp_path: Path, capsys) -> None:
     wf = _lidar_survey(tmp_path / "s", crs=None)
-    assert main(["run", str(wf), "--workers", "1"]) == 2
+    assert main(["run", str(wf), "--workers", "1", "--stages", "ingest"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "tile_0.laz" in err and "crs:" in err
     out = tmp_path / "s" / "out"
@@ -121,22 +125,22 @@ def test_laz_without_crs_and_no_crs_in_workflow(tmp_path: Path, capsys) -> None:
     doc = yaml.safe_load(wf.read_text())
     doc["crs"] = "EPSG:2154"
     wf.write_text(yaml.safe_dump(doc))
-    assert main(["run", str(wf), "--workers", "1"]) == 0
+    assert main(["run", str(wf), "--workers", "1", "--stages", "ingest"]) == 0
 
 
 def test_file_that_is_not_las(tmp_path: Path, capsys) -> None:
     wf = _lidar_survey(tmp_path / "s")
     (tmp_path / "s" / "tile_1.laz").write_bytes(b"this is not a point cloud" * 10)
-    assert main(["run", str(wf), "--workers", "1"]) == 2
+    assert main(["run", str(wf), "--workers", "1", "--stages", "ingest"]) == 2
     err = capsys.readouterr().err
     assert "tile_1.laz" in err
 
 
 def test_rerun_of_a_point_cloud_survey_executes_nothing(tmp_path: Path) -> None:
     wf = _lidar_survey(tmp_path / "s")
-    first = run_workflow(wf, RunOptions(workers=1))
+    first = run_workflow(wf, RunOptions(workers=1, stages="ingest"))
     sums = artefact_sums(first.out_dir)
-    again = run_workflow(wf, RunOptions(workers=1)).manifest
+    again = run_workflow(wf, RunOptions(workers=1, stages="ingest")).manifest
     assert all(s.tasks_executed == 0 for s in again.stages)
     assert artefact_sums(first.out_dir) == sums
 

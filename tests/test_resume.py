@@ -17,6 +17,8 @@ from survey_factory import make_survey
 from pipeline.manifest import Manifest
 
 TWIN = [sys.executable, "-m", "pipeline.cli"]
+#: Fixed creation time for the twin index (reproducible builds), so runs compare byte for byte.
+ENV = {**os.environ, "SOURCE_DATE_EPOCH": "1700000000"}
 
 
 def _start(wf: Path, out: Path) -> subprocess.Popen:
@@ -25,6 +27,7 @@ def _start(wf: Path, out: Path) -> subprocess.Popen:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         start_new_session=True,
+        env=ENV,
     )
 
 
@@ -60,7 +63,9 @@ def test_sigkill_at_any_point_then_resume_gives_identical_outputs(tmp_path: Path
     ref = tmp_path / "ref"
     assert (
         subprocess.run(
-            [*TWIN, "run", str(wf), "--out", str(ref), "--workers", "2"], capture_output=True
+            [*TWIN, "run", str(wf), "--out", str(ref), "--workers", "2"],
+            capture_output=True,
+            env=ENV,
         ).returncode
         == 0
     )
@@ -81,13 +86,19 @@ def test_sigkill_at_any_point_then_resume_gives_identical_outputs(tmp_path: Path
     assert killed >= 3, "the run finished before most kill points; make the survey larger"
 
     final = subprocess.run(
-        [*TWIN, "run", str(wf), "--out", str(out), "--workers", "2"], capture_output=True, text=True
+        [*TWIN, "run", str(wf), "--out", str(out), "--workers", "2"],
+        capture_output=True,
+        text=True,
+        env=ENV,
     )
     assert final.returncode == 0, final.stderr
     assert artefact_sums(out) == expected
     # Work finished before the kills was not redone.
     again = subprocess.run(
-        [*TWIN, "run", str(wf), "--out", str(out), "--workers", "1"], capture_output=True, text=True
+        [*TWIN, "run", str(wf), "--out", str(out), "--workers", "1"],
+        capture_output=True,
+        text=True,
+        env=ENV,
     )
     assert again.returncode == 0
     m = Manifest.read(out)

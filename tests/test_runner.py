@@ -12,8 +12,15 @@ from survey_factory import make_survey
 from pipeline.errors import UserInputError
 from pipeline.manifest import Manifest
 from pipeline.runner import RunOptions, run_workflow
+from pipeline.stages import IngestStage, TileStage
 
 OPTS = RunOptions(workers=1)
+#: The runner's behaviour is the same for every stage; two small ones keep these tests fast.
+STAGES = [IngestStage(), TileStage()]
+
+
+def run(workflow: Path, options: RunOptions = OPTS):
+    return run_workflow(workflow, options, stages=STAGES)
 
 
 def _executed(manifest: Manifest) -> dict[str, int]:
@@ -40,67 +47,67 @@ def survey(tmp_path: Path) -> Path:
 
 
 def test_second_run_executes_no_task(survey: Path) -> None:
-    first = run_workflow(survey, OPTS).manifest
+    first = run(survey, OPTS).manifest
     assert first.status == "succeeded"
     assert _executed(first) == {"ingest": 20, "tile": 1}
-    second = run_workflow(survey, OPTS).manifest
+    second = run(survey, OPTS).manifest
     assert _executed(second) == {"ingest": 0, "tile": 0}
     assert all(s.tasks_cached == s.tasks_total > 0 for s in second.stages)
 
 
 def test_changing_one_stage_parameter_reruns_that_stage_only(survey: Path) -> None:
-    run_workflow(survey, OPTS)
+    run(survey, OPTS)
     _edit(survey, tiling={"tile_size_m": 30.0})
-    m = run_workflow(survey, OPTS).manifest
+    m = run(survey, OPTS).manifest
     assert _executed(m) == {"ingest": 0, "tile": 1}
     assert len(m.tiles) == 4 * 4  # 120 m x 100 m in 30 m tiles
     _edit(survey, stages={"ingest": {"compression": "lzw"}})
-    m = run_workflow(survey, OPTS).manifest
+    m = run(survey, OPTS).manifest
     assert _executed(m)["ingest"] == 20
     assert _executed(m)["tile"] == 0  # its inputs (grid, tiling) did not change
 
 
 def test_changed_input_file_reruns_and_unchanged_stays_cached(survey: Path) -> None:
-    run_workflow(survey, OPTS)
+    run(survey, OPTS)
     dtm = survey.parent / "dtm.tif"
     import rasterio
 
     with rasterio.open(dtm, "r+") as dst:
         data = dst.read(1)
         dst.write(data + 1.0, 1)
-    m = run_workflow(survey, OPTS).manifest
+    m = run(survey, OPTS).manifest
     # Every chunk reads every input, so all 16 rerun; their DSM and ortho parts come out
     # byte-identical, so only the dtm and ndsm COGs are rebuilt.
     assert _executed(m) == {"ingest": 16 + 2, "tile": 0}
 
 
 def test_force_and_stage_selection(survey: Path) -> None:
-    run_workflow(survey, OPTS)
-    m = run_workflow(survey, RunOptions(workers=1, force=True, stages="tile")).manifest
+    run(survey, OPTS)
+    m = run(survey, RunOptions(workers=1, force=True, stages="tile")).manifest
     assert _executed(m) == {"ingest": 0, "tile": 1}
-    m = run_workflow(survey, RunOptions(workers=1, force=True, stages="ingest")).manifest
+    m = run(survey, RunOptions(workers=1, force=True, stages="ingest")).manifest
     assert _executed(m) == {"ingest": 20}  # stages after the last selected one are not run
     with pytest.raises(UserInputError, match="unknown stage"):
-        run_workflow(survey, RunOptions(workers=1, stages="ingest,segmnt"))
+        run(survey, RunOptions(workers=1, stages="ingest,segmnt"))
 
 
 def test_unselected_stage_must_be_cached(survey: Path) -> None:
     with pytest.raises(UserInputError, match="stage ingest is not selected"):
-        run_workflow(survey, RunOptions(workers=1, stages="tile"))
+        run(survey, RunOptions(workers=1, stages="tile"))
 
 
 def test_a_damaged_output_is_recomputed(survey: Path) -> None:
-    out = run_workflow(survey, OPTS).out_dir
+    out = run(survey, OPTS).out_dir
     dsm = out / "rasters" / "dsm.tif"
     good = dsm.read_bytes()
     dsm.write_bytes(good[: len(good) // 2])  # what a crash without atomic writes would leave
-    m = run_workflow(survey, OPTS).manifest
+    m = run(survey, OPTS).manifest
     assert _executed(m) == {"ingest": 1, "tile": 0}
     assert dsm.read_bytes() == good
 
 
 def test_manifest_records_inputs_grid_tiles_stages_artifacts(survey: Path) -> None:
-    result = run_workflow(survey, OPTS)
+    result = run(survey, OPTS)
     doc = json.loads((result.out_dir / "manifest.json").read_text())
     m = Manifest.model_validate(doc)
     assert m.working_crs == "EPSG:32633"
@@ -120,15 +127,15 @@ def test_manifest_records_inputs_grid_tiles_stages_artifacts(survey: Path) -> No
 
 
 def test_stale_temporaries_are_removed(survey: Path) -> None:
-    out = run_workflow(survey, OPTS).out_dir
+    out = run(survey, OPTS).out_dir
     junk = out / "rasters" / ".dsm.tmp-deadbeef.tif"
     junk.write_bytes(b"half")
-    run_workflow(survey, OPTS)
+    run(survey, OPTS)
     assert not junk.exists()
 
 
 def test_out_option_overrides_workflow_output(survey: Path, tmp_path: Path) -> None:
-    res = run_workflow(survey, RunOptions(workers=1, out=tmp_path / "elsewhere"))
+    res = run(survey, RunOptions(workers=1, out=tmp_path / "elsewhere"))
     assert res.out_dir == (tmp_path / "elsewhere").resolve()
     assert (tmp_path / "elsewhere" / "rasters" / "dsm.tif").is_file()
     assert not (survey.parent / "out").exists()

@@ -116,6 +116,7 @@ def test_workflow_yaml(sample: SamplePaths) -> None:
             "dsm": "dsm.tif",
             "dtm": "dtm.tif",
             "records": "records.geojson",
+            "records_mapping": {"id_field": "record_id"},
         },
         "tiling": {"tile_size_m": 80.0, "overlap_m": 8.0},
         "stages": {"export": {"geoid_grid": "egm96_15.gtx"}},

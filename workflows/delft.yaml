@@ -13,4 +13,10 @@ grid:
 tiling:
   tile_size_m: 100.0
   overlap_m: 10.0
+stages:
+  export:
+    # NAP heights are orthometric; ECEF needs ellipsoidal ones. EGM96 (Debian proj-data, on PROJ's
+    # search path) approximates the national geoid to within about a metre; give the
+    # national grid here when you have it.
+    geoid_grid: egm96_15.gtx
 output: ../out/delft

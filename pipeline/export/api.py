@@ -57,6 +57,14 @@ class ExportResult:
     warnings: list[str] = field(default_factory=list)
 
 
+def _creation_time() -> str:
+    """Now (UTC), or ``SOURCE_DATE_EPOCH`` when set: the reproducible-builds convention, so a
+    rerun (or a resumed run) can produce a byte-identical index."""
+    epoch = os.environ.get("SOURCE_DATE_EPOCH")
+    when = datetime.fromtimestamp(int(epoch), UTC) if epoch else datetime.now(UTC)
+    return when.isoformat(timespec="seconds")
+
+
 def _flag(flags: list[list[dict[str, str]]], i: int, code: str, reason: str) -> None:
     flags[i].append({"code": code, "reason": reason})
 
@@ -400,7 +408,7 @@ def _write(
     gpath = heights.geoid_path
     index = TwinIndex(
         twin_version=params.twin_version,
-        created=datetime.now(UTC).isoformat(timespec="seconds"),
+        created=_creation_time(),
         working_crs=_crs_label(crs),
         heights=HeightsInfo(
             vertical_datum=heights.vertical_datum,

@@ -27,13 +27,16 @@ FIXED_DATE = "2000-01-01T00:00:00.000Z"
 
 
 def write_gpkg(layers: Mapping[str, gpd.GeoDataFrame], path: str | Path) -> None:
-    """Write ``layers`` (name -> frame) into one GeoPackage at ``path``, atomically."""
+    """Write ``layers`` (name -> frame) into one GeoPackage at ``path``, atomically.
+
+    List and dict values are stored as JSON text (:func:`encode_nested`).
+    """
     # A process-wide GDAL option; every GeoPackage this package writes wants the same value.
     pyogrio.set_gdal_config_options({"OGR_CURRENT_DATE": FIXED_DATE})
     with atomic_path(path) as tmp:
         for i, (name, frame) in enumerate(layers.items()):
             pyogrio.write_dataframe(
-                frame,
+                encode_nested(frame),
                 tmp,
                 layer=name,
                 driver="GPKG",

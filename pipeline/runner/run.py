@@ -138,8 +138,15 @@ def _run_locked(
 ) -> None:
     from pipeline.stages.survey import prepare_survey
 
+    last = max(
+        (i for i, s in enumerate(ordered) if selected is None or s.name in selected), default=-1
+    )
     # Everything that can be wrong with the inputs is found here, before any work.
-    survey = prepare_survey(workflow)
+    survey = prepare_survey(
+        workflow,
+        base_dir=Path(manifest.workflow_path).parent,
+        check_export="export" in {s.name for s in ordered[: last + 1]},
+    )
     memo = ChecksumMemo(out_dir / CACHE_DIR / "checksums.json")
     manifest.inputs = [
         InputRecord(role=role, path=str(p), sha256=memo.sha256(p), size_bytes=p.stat().st_size)
@@ -148,9 +155,6 @@ def _run_locked(
     survey.describe(manifest)
     manifest.write(out_dir)
 
-    last = max(
-        (i for i, s in enumerate(ordered) if selected is None or s.name in selected), default=-1
-    )
     cache = CacheStore(out_dir)
     produced: dict[str, str] = {}  # absolute path -> sha256 of files written in this run
 

@@ -145,6 +145,8 @@ def _workflow_text(seed: int, extent_m: float) -> str:
         "  dsm: dsm.tif\n"
         "  dtm: dtm.tif\n"
         "  records: records.geojson\n"
+        "  records_mapping:\n"
+        "    id_field: record_id\n"
         "tiling:\n"
         f"  tile_size_m: {tile!r}\n"
         "  overlap_m: 8.0\n"

@@ -1,10 +1,29 @@
 """The stages, in DAG order. Each is a small class: parameters that key its cache, and a plan."""
 
+from pipeline.stages.crosscheck import CrosscheckStage
+from pipeline.stages.export import ExportStage
+from pipeline.stages.heights import HeightsStage
 from pipeline.stages.ingest import IngestStage
+from pipeline.stages.segment import SegmentStage
 from pipeline.stages.tile import TileStage
 
-#: Every implemented stage. Planned after these: segment, heights, crosscheck, export,
-#: validate-registrations (see docs/architecture.md).
-STAGES = (IngestStage(), TileStage())
+#: Every implemented stage, in DAG order. validate-registrations (pipeline.ar) follows once
+#: the registration checks read the twin.
+STAGES = (
+    IngestStage(),
+    TileStage(),
+    SegmentStage(),
+    HeightsStage(),
+    CrosscheckStage(),
+    ExportStage(),
+)
 
-__all__ = ["STAGES", "IngestStage", "TileStage"]
+__all__ = [
+    "STAGES",
+    "CrosscheckStage",
+    "ExportStage",
+    "HeightsStage",
+    "IngestStage",
+    "SegmentStage",
+    "TileStage",
+]

@@ -16,7 +16,7 @@ from typing import Any
 from pipeline.config import Workflow
 from pipeline.crosscheck import CrosscheckParams, RecordsMapping, crosscheck, read_records
 from pipeline.crosscheck.report import write_report
-from pipeline.io.vector import decode_nested, encode_nested, read_layer, write_gpkg
+from pipeline.io.vector import decode_nested, read_layer, write_gpkg
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 
@@ -51,7 +51,7 @@ def crosscheck_task(
         mapping=RecordsMapping.model_validate(dict(mapping)),
     )
     write_gpkg(
-        {"buildings": encode_nested(result.buildings), "records": encode_nested(result.records)},
+        {"buildings": result.buildings, "records": result.records},
         out_path,
     )
     write_report(result.report, report_path)
@@ -88,7 +88,11 @@ class CrosscheckStage:
                 kwargs={
                     "buildings": str(buildings),
                     "records": str(records) if records is not None else None,
-                    "mapping": ctx.workflow.inputs.records_mapping.model_dump(mode="json"),
+                    # Only the keys the workflow set: a default field the source lacks is
+                    # tolerated, a field named explicitly must exist.
+                    "mapping": ctx.workflow.inputs.records_mapping.model_dump(
+                        mode="json", exclude_unset=True
+                    ),
                     "params": ctx.workflow.stages.crosscheck.model_dump(mode="json"),
                     "coverage": str(ctx.path("dsm")),
                     "working_crs": ctx.survey.grid.crs,

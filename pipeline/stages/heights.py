@@ -26,7 +26,7 @@ from pipeline.constants import WORK_DIR
 from pipeline.grid import WorkingGrid, make_tiles
 from pipeline.heights import HeightsParams, check_unmeasurable, measure_buildings, summarise
 from pipeline.io.atomic import write_bytes_atomic
-from pipeline.io.vector import encode_nested, read_layer, write_gpkg
+from pipeline.io.vector import read_layer, write_gpkg
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 from pipeline.types import BBox
@@ -109,7 +109,7 @@ def heights_join(
     keep = [c for c in frame.columns if c == "id" or c not in table.columns]
     merged = frame[keep].merge(table, on="id", how="left", validate="one_to_one")
     merged = merged.sort_values("id").reset_index(drop=True)
-    write_gpkg({BUILDINGS_LAYER: encode_nested(merged.set_geometry("geometry"))}, out_path)
+    write_gpkg({BUILDINGS_LAYER: merged.set_geometry("geometry")}, out_path)
     return {"summary": summarise(pd.DataFrame(rows))}
 
 

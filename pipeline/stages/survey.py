@@ -206,13 +206,31 @@ def _scan_point_clouds(workflow: Workflow) -> tuple[PointCloudSurvey | None, Poi
     return survey, params
 
 
-def prepare_survey(workflow: Workflow) -> Survey:
+def _check_export_heights(workflow: Workflow, vertical: str | None, base_dir: Path) -> None:
+    """Fail before any work when the export could not place the heights (no geoid grid)."""
+    from pipeline.export import resolve_height_model
+    from pipeline.stages.export import resolve_grid
+
+    params = workflow.stages.export
+    if params.geoid_grid is not None:
+        params = params.model_copy(update={"geoid_grid": resolve_grid(params.geoid_grid, base_dir)})
+    resolve_height_model(vertical, params)
+
+
+def prepare_survey(
+    workflow: Workflow, *, base_dir: Path | None = None, check_export: bool = False
+) -> Survey:
     """Check every input and fix the working grid; no output is written.
+
+    ``check_export`` also checks that the export can place the heights (geoid grid found,
+    relative to ``base_dir``, the workflow's folder; or heights ellipsoidal; or orthometric
+    explicitly accepted).
 
     Raises
     ------
     UserInputError
-        A missing, corrupt, unreferenced or implausible input, or inputs that do not overlap.
+        A missing, corrupt, unreferenced or implausible input, inputs that do not overlap, or
+        orthometric heights with no geoid grid and no acceptance.
     """
     inputs = workflow.inputs
     infos = []
@@ -252,7 +270,7 @@ def prepare_survey(workflow: Workflow) -> Survey:
                 "dsm_sample_radius_m": None if radius is None else min(radius, res / 2),
             }
         )
-    return Survey(
+    survey = Survey(
         rasters={i.role: i for i in infos},
         grid=grid,
         point_cloud=pc,
@@ -260,3 +278,6 @@ def prepare_survey(workflow: Workflow) -> Survey:
         other_inputs=others,
         declared_vertical_crs=_declared_vertical(workflow),
     )
+    if check_export:
+        _check_export_heights(workflow, survey.vertical_datum, base_dir or Path.cwd())
+    return survey

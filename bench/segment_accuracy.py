@@ -1,0 +1,135 @@
+"""Accuracy of building segmentation: synthetic test seeds and the real surveys.
+
+    python bench/segment_accuracy.py synthetic [--seeds 1,2,3,4,5] [--model M] [--modes ...]
+    python bench/segment_accuracy.py real --mtp /tmp/mtp --delft /tmp/delft
+
+``synthetic``: 400 m x 400 m at 0.1 m samples of seeds never used in training (training uses
+1000+, validation 1900+), scored against truth/buildings.geojson.
+``real``: working-grid rasters of ``twin run workflows/montpellier.yaml --out /tmp/mtp`` and
+``twin run workflows/delft.yaml --out /tmp/delft``; labels are the class-6 (building) cells of
+classes.tif, and for Delft also the BGT footprints (bgt_pand.sqlite).
+Each mode: ``fused`` (model x gates), ``model`` (model alone), ``rule`` (nDSM rule alone).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+import geopandas as gpd
+import numpy as np
+import rasterio
+
+from pipeline.evaluation import evaluate, footprints_from_class_raster
+from pipeline.sample import generate_sample
+from pipeline.segmentation import SegmentParams, load_model
+from pipeline.segmentation.tiles import segment_arrays
+from pipeline.segmentation.train.data import read_survey
+
+
+def _row(rep, name: str) -> dict:  # noqa: ANN001
+    return {
+        "case": name,
+        "pixel_iou": round(rep.pixel.iou, 4),
+        "f1": round(rep.objects.f1, 4),
+        "precision": round(rep.objects.precision, 4),
+        "recall": round(rep.objects.recall, 4),
+        "n_pred": rep.objects.n_predicted,
+        "n_truth": rep.objects.n_truth,
+        "boundary_median_m": None
+        if rep.boundary.median_m is None
+        else round(rep.boundary.median_m, 3),
+        "large_found": f"{rep.large.detected}/{rep.large.n}",
+        "large_matched": f"{rep.large.matched}/{rep.large.n}",
+    }
+
+
+def synthetic(a: argparse.Namespace) -> list[dict]:
+    rows = []
+    for mode in a.modes.split(","):
+        card, session = load_model("ndsm-rule" if mode == "rule" else a.model)
+        params = SegmentParams(fusion=mode)
+        per = []
+        for s in [int(x) for x in a.seeds.split(",")]:
+            d = a.cache / f"s{s}"
+            if not (d / "dsm.tif").exists():
+                generate_sample(d, seed=s, extent_m=400.0, gsd_m=0.1)
+            r, t, crs = read_survey(d)
+            if mode == "rule":
+                r = {"ndsm": r["ndsm"], "dsm": r["dsm"]}
+            gdf, _ = segment_arrays(r, t, crs, card=card, session=session, params=params)
+            rep = evaluate(gdf, gpd.read_file(d / "truth" / "buildings.geojson"), gsd_m=0.1)
+            row = _row(rep, f"seed{s} {card.source} {mode}")
+            per.append(row)
+            print(json.dumps(row), flush=True)
+        mean = {
+            k: round(float(np.mean([p[k] for p in per])), 4)
+            for k in ("pixel_iou", "f1", "precision", "recall", "boundary_median_m")
+        }
+        mean["case"] = f"MEAN {card.source} {mode}"
+        print(json.dumps(mean), flush=True)
+        rows += per + [mean]
+    return rows
+
+
+def _read_out(out: Path) -> tuple[dict, object, str]:
+    r = {}
+    for name in ("ortho", "ndsm", "dsm"):
+        p = out / "rasters" / f"{name}.tif"
+        if p.exists():
+            with rasterio.open(p) as src:
+                r[name] = src.read() if name == "ortho" else src.read(1)
+                t, crs = src.transform, src.crs.to_wkt()
+    return r, t, crs
+
+
+def real(a: argparse.Namespace) -> list[dict]:
+    rows = []
+    cases = []
+    if a.mtp and (a.mtp / "rasters" / "ndsm.tif").exists():
+        cases.append(("montpellier", a.mtp, None))
+    if a.delft and (a.delft / "rasters" / "ndsm.tif").exists():
+        cases.append(("delft", a.delft, a.shared / "delft" / "bgt_pand.sqlite"))
+    for name, out, vector_truth in cases:
+        r, t, crs = _read_out(out)
+        with rasterio.open(out / "rasters" / "ndsm.tif") as src:
+            valid = (src.read_masks(1) > 0, src.transform)
+        tg, tmask, tt = footprints_from_class_raster(out / "rasters" / "classes.tif")
+        modes = ["fused", "model", "rule"] if "ortho" in r else ["rule"]
+        for mode in modes:
+            card, session = load_model("ndsm-rule" if mode == "rule" else a.model)
+            rr = r if mode != "rule" else {k: v for k, v in r.items() if k != "ortho"}
+            gdf, _ = segment_arrays(
+                rr, t, crs, card=card, session=session, params=SegmentParams(fusion=mode)
+            )
+            rep = evaluate(gdf, tg, truth_mask=(tmask, tt), valid=valid)
+            rows.append(_row(rep, f"{name} {card.source} {mode} vs class-6"))
+            print(json.dumps(rows[-1]), flush=True)
+            if vector_truth is not None:
+                truth = gpd.read_file(vector_truth)
+                rep = evaluate(gdf, truth, valid=valid, gsd_m=0.5)
+                rows.append(_row(rep, f"{name} {card.source} {mode} vs BGT"))
+                print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("what", choices=["synthetic", "real"])
+    ap.add_argument("--seeds", default="1,2,3,4,5")
+    ap.add_argument("--model", default="building-rgbn-unet8")
+    ap.add_argument("--modes", default="fused,model,rule")
+    ap.add_argument("--cache", type=Path, default=Path("/tmp/twin-bench-segment/test"))
+    ap.add_argument("--mtp", type=Path, default=Path("/tmp/mtp"))
+    ap.add_argument("--delft", type=Path, default=Path("/tmp/delft"))
+    ap.add_argument(
+        "--shared", type=Path, default=Path(os.environ.get("TWIN_SHARED_DATA", "/work/shared/data"))
+    )
+    a = ap.parse_args()
+    synthetic(a) if a.what == "synthetic" else real(a)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,74 @@
+"""Parameters of building segmentation (pydantic v2, ``extra="forbid"``, units in the names)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class SegmentParams(BaseModel):
+    """How the model probability becomes building footprints.
+
+    Lengths are metres and areas square metres in the working CRS.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # --- inference ---
+    batch_windows: int = Field(8, ge=1, description="Model windows per onnxruntime call.")
+    fallback_model: str | None = Field(
+        "ndsm-rule",
+        description="Model or rule used when the survey lacks a channel of the model; None=fail.",
+    )
+    # --- fusion (see docs/segmentation.md) ---
+    fusion: Literal["fused", "model", "rule"] = Field(
+        "fused", description="fused: model x physical gates; model: model only; rule: gates only."
+    )
+    min_height_m: float = Field(2.0, description="nDSM gate centre: buildings stand this tall.")
+    height_softness_m: float = Field(0.3, gt=0.0, description="Width of the nDSM sigmoid gate.")
+    exg_max: float | None = Field(
+        0.33, description="Excess-green gate centre (vegetation above it); None = no gate."
+    )
+    exg_softness: float = Field(0.03, gt=0.0)
+    roughness_max_m: float | None = Field(
+        0.15, description="Roughness gate centre (windowed median), metres; None = no gate."
+    )
+    roughness_window_m: float = Field(
+        2.25, gt=0.0, description="Side of the median window of the roughness gate."
+    )
+    roughness_in_fused: bool = Field(
+        False, description="Apply the roughness gate to the model too (always used by the rule)."
+    )
+    threshold: float = Field(0.5, gt=0.0, lt=1.0, description="Building if fused prob >= this.")
+    # --- clean-up ---
+    open_radius_m: float = Field(0.3, ge=0.0, description="Morphological opening radius.")
+    min_area_m2: float = Field(15.0, ge=0.0, description="Drop buildings/parts below this.")
+    max_hole_m2: float = Field(
+        10.0, ge=0.0, description="Fill holes below this; larger ones are courtyards and stay."
+    )
+    # --- instances ---
+    split_on_edges: bool = Field(True, description="Separate touching buildings on the edge class.")
+    interior_threshold: float = Field(
+        0.7, gt=0.0, lt=1.0, description="Seeds: interior-class probability >= this."
+    )
+    merge_colour_max: float | None = Field(
+        15.0,
+        description="Re-merge touching split parts whose mean RGB differ less (0-255); None=off.",
+    )
+    split_step_m: float | None = Field(
+        None, description="Also split where the nDSM steps by more than this; None = off."
+    )
+    split_step_rule_m: float | None = Field(
+        None, description="Step split of the nDSM rule (it has no edge class); None = off."
+    )
+    # --- vectorise ---
+    simplify_m: float = Field(0.2, ge=0.0, description="Douglas-Peucker tolerance.")
+    regularise: bool = True
+    regularise_tolerance_m: float = Field(
+        0.5, ge=0.0, description="A regularised outline moves no edge farther than this."
+    )
+    right_angle_tolerance_deg: float = Field(
+        15.0, ge=0.0, le=45.0, description="Edges this close to the dominant axes are snapped."
+    )
+    id_grid_m: float = Field(1.0, gt=0.0, description="Rounding of the point that seeds the id.")

@@ -1,0 +1,76 @@
+"""Reference tile loop (what the segment stage does): padded tiles -> one footprint layer.
+
+Used by the bench and the evaluation scripts on in-memory rasters; the stage reads the same
+padded windows from the working-grid COGs instead.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+
+import geopandas as gpd
+import numpy as np
+import pandas as pd
+from affine import Affine
+
+from pipeline.grid import WorkingGrid, make_tiles
+from pipeline.segmentation.card import ModelCard
+from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.segment import footprints_from_mask, segment_window
+
+#: Padded margin that keeps every building of the synthetic samples whole in the tile owning
+#: its representative point (largest rep-point-to-outline distance ~ 26 m) with model context.
+RECOMMENDED_OVERLAP_M = 32.0
+
+
+def segment_arrays(
+    rasters: Mapping[str, np.ndarray],
+    transform: Affine,
+    crs: str,
+    *,
+    card: ModelCard,
+    session: object,
+    params: SegmentParams | None = None,
+    tile_size_m: float = 200.0,
+    overlap_m: float = RECOMMENDED_OVERLAP_M,
+    profile: dict[str, float] | None = None,
+) -> tuple[gpd.GeoDataFrame, np.ndarray]:
+    """Footprints (working CRS) and the building probability of whole-survey arrays."""
+    params = params or SegmentParams()
+    ndsm = rasters["ndsm"]
+    grid = WorkingGrid(crs=crs, transform=transform, width=ndsm.shape[1], height=ndsm.shape[0])
+    prob = np.full(ndsm.shape, np.nan, np.float32)
+    frames = []
+    for tile in make_tiles(grid, tile_size_m=tile_size_m, overlap_m=overlap_m):
+        pw = tile.padded
+        rs = slice(int(pw.row_off), int(pw.row_off + pw.height))
+        cs = slice(int(pw.col_off), int(pw.col_off + pw.width))
+        win = {k: (v[:, rs, cs] if v.ndim == 3 else v[rs, cs]) for k, v in rasters.items()}
+        wt = transform * Affine.translation(pw.col_off, pw.row_off)
+        p, labels = segment_window(
+            win, wt, card=card, session=session, params=params, profile=profile
+        )
+        t0 = time.perf_counter()
+        frames.append(
+            footprints_from_mask(
+                labels,
+                p,
+                win["ndsm"],
+                wt,
+                params=params,
+                core_bounds=tile.core_bounds(grid),
+                source=card.source,
+                crs=crs,
+            )
+        )
+        if profile is not None:
+            profile["vectorise"] = profile.get("vectorise", 0.0) + time.perf_counter() - t0
+        c = tile.core_in_padded
+        r0, c0 = int(c.row_off), int(c.col_off)
+        prob[
+            int(tile.core.row_off) : int(tile.core.row_off + tile.core.height),
+            int(tile.core.col_off) : int(tile.core.col_off + tile.core.width),
+        ] = p[r0 : r0 + int(c.height), c0 : c0 + int(c.width)]
+    gdf = gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), crs=crs)
+    return gdf, prob

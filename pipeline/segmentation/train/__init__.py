@@ -1,0 +1,1 @@
+"""Training of the bundled segmentation models (PyTorch, the optional ``train`` extra only)."""

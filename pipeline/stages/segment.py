@@ -1,0 +1,222 @@
+"""Stage ``segment``: building footprints (role ``buildings``) and a building-probability COG.
+
+Per tile (one dask task each) the padded window of the working-grid COGs (ortho, nDSM, DSM) goes
+through :func:`pipeline.segmentation.segment_window` (onnxruntime, one session per worker
+process, sliding windows aligned to a global grid so overlapping tiles agree) and
+:func:`~pipeline.segmentation.footprints_from_mask`, which keeps the buildings whose
+representative point lies in the tile's core: a building crossing tile borders comes out once,
+whole, when the margin (``stages.segment.overlap_m``, default 32 m) exceeds its reach from that
+point. A last step merges the tiles' footprints into ``stages/segment/buildings.gpkg`` (working
+CRS; ``id``, ``area_m2``, ``confidence``, ``source``) and their probability cores into
+``rasters/building_probability.tif`` (float32 0-1, nodata -9999).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import geopandas as gpd
+import numpy as np
+import pandas as pd
+import rasterio
+from rasterio.windows import Window
+from rasterio.windows import transform as window_transform
+
+from pipeline.config import SegmentStageParams, Workflow
+from pipeline.constants import ELEVATION_NODATA, WORK_DIR
+from pipeline.grid import WorkingGrid, make_tiles
+from pipeline.io.atomic import write_bytes_atomic
+from pipeline.io.cog import GDAL_ENV, mosaic_to_cog, write_geotiff
+from pipeline.io.vector import write_gpkg
+from pipeline.runner.stage import StageContext, StageOutput, StagePlan
+from pipeline.runner.tasks import TaskSpec
+
+OUTPUT = "stages/segment/buildings.gpkg"
+PROBABILITY = "rasters/building_probability.tif"
+COLUMNS = ["id", "area_m2", "confidence", "source", "geometry"]
+
+
+def _read(path: str, window: Window, bands: list[int] | None = None) -> np.ndarray:
+    with rasterio.open(path) as src:
+        return src.read(bands if bands else 1, window=window)
+
+
+def segment_tile(
+    *,
+    rasters: Mapping[str, str],
+    grid: Mapping[str, Any],
+    padded: tuple[int, int, int, int],
+    core: tuple[int, int, int, int],
+    params: Mapping[str, Any],
+    footprints_path: str,
+    probability_path: str,
+) -> dict[str, Any]:
+    """Task: footprints owned by one tile (GeoJSON, working CRS) and its probability core."""
+    from pipeline.segmentation import footprints_from_mask, segment_window, select_model
+
+    wg = WorkingGrid.from_dict(dict(grid))
+    stage = SegmentStageParams.model_validate(dict(params))
+    lib = stage.library_params()
+    pwin, cwin = Window(*padded), Window(*core)
+    with rasterio.Env(**GDAL_ENV):
+        arrays = {
+            name: _read(path, pwin, [1, 2, 3, 4] if name == "ortho" else None)
+            for name, path in rasters.items()
+        }
+    available = (["red", "green", "blue"] if "ortho" in arrays else []) + [
+        n for n in ("ndsm", "dsm") if n in arrays
+    ]
+    card, session = select_model(available, stage.model, params=lib)
+    ptransform = window_transform(pwin, wg.transform)
+    prob, labels = segment_window(arrays, ptransform, card=card, session=session, params=lib)
+    core_bounds = rasterio.windows.bounds(cwin, wg.transform)
+    frame = footprints_from_mask(
+        labels,
+        prob,
+        arrays["ndsm"],
+        ptransform,
+        params=lib,
+        core_bounds=core_bounds,
+        source=card.source,
+        crs=wg.crs,
+    )
+    text = (
+        frame[COLUMNS].to_json(sort_keys=True, drop_id=True)
+        if len(frame)
+        else json.dumps({"type": "FeatureCollection", "features": []})
+    )
+    write_bytes_atomic(footprints_path, text.encode())
+    r0, c0 = int(cwin.row_off - pwin.row_off), int(cwin.col_off - pwin.col_off)
+    core_prob = prob[r0 : r0 + int(cwin.height), c0 : c0 + int(cwin.width)]
+    core_prob = np.where(np.isfinite(core_prob), core_prob, ELEVATION_NODATA).astype("float32")
+    write_geotiff(
+        Path(probability_path),
+        core_prob[None],
+        crs_wkt=wg.crs,
+        transform=window_transform(cwin, wg.transform),
+        nodata=ELEVATION_NODATA,
+        compression="zstd",
+        compression_level=1,
+    )
+    return {"buildings": len(frame), "model": card.source}
+
+
+def segment_merge(*, tiles: list[str], crs_wkt: str, out_path: str) -> dict[str, Any]:
+    """Task: one footprint layer from the tiles' GeoJSON files."""
+    frames = [gpd.read_file(t) for t in tiles]
+    frames = [f for f in frames if len(f)]
+    if frames:
+        merged = gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), crs=crs_wkt)
+    else:
+        merged = gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs_wkt)
+    merged = merged.set_crs(crs_wkt, allow_override=True)[COLUMNS]
+    if not merged["id"].is_unique:
+        dup = merged["id"][merged["id"].duplicated()].iloc[0]
+        raise RuntimeError(f"building id {dup} appears in two tiles: tile ownership failed")
+    merged = merged.sort_values("id").reset_index(drop=True)
+    write_gpkg({"buildings": merged}, out_path)
+    sources = sorted(set(merged["source"])) if len(merged) else []
+    return {"summary": {"buildings": len(merged), "models": ", ".join(sources)}}
+
+
+def probability_cog(
+    *,
+    chunks: list[tuple[str, tuple[int, int, int, int]]],
+    grid: Mapping[str, Any],
+    out_path: str,
+) -> dict[str, Any]:
+    wg = WorkingGrid.from_dict(dict(grid))
+    mosaic_to_cog(
+        [(Path(p), w) for p, w in chunks],
+        Path(out_path),
+        crs_wkt=wg.crs,
+        transform=wg.transform,
+        width=wg.width,
+        height=wg.height,
+        dtype="float32",
+        bands=1,
+        nodata=ELEVATION_NODATA,
+    )
+    return {}
+
+
+def _window(w: Window) -> tuple[int, int, int, int]:
+    return (int(w.col_off), int(w.row_off), int(w.width), int(w.height))
+
+
+class SegmentStage:
+    """Working-grid rasters -> building footprints (role ``buildings``), probability COG."""
+
+    name = "segment"
+    depends_on: tuple[str, ...] = ("tile",)
+
+    def params(self, workflow: Workflow) -> dict[str, Any]:
+        return {
+            "segment": workflow.stages.segment.model_dump(mode="json"),
+            "tiling": workflow.tiling.model_dump(mode="json"),
+        }
+
+    def plan(self, ctx: StageContext) -> StagePlan:
+        grid = ctx.survey.grid
+        stage = ctx.workflow.stages.segment
+        params = stage.model_dump(mode="json")
+        rasters = {r: str(ctx.path(r)) for r in ("ortho", "ndsm", "dsm") if r in ctx.artifacts}
+        overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
+        tiles = make_tiles(grid, tile_size_m=ctx.workflow.tiling.tile_size_m, overlap_m=overlap)
+        feet = {t.id: f"{WORK_DIR}/segment/{t.id}.geojson" for t in tiles}
+        probs = {t.id: f"{WORK_DIR}/segment/probability/{t.id}.tif" for t in tiles}
+        inputs = tuple(Path(p) for p in rasters.values())
+        yield [
+            TaskSpec(
+                name=f"tile-{t.id}",
+                func=segment_tile,
+                kwargs={
+                    "rasters": rasters,
+                    "grid": grid.to_dict(),
+                    "padded": _window(t.padded),
+                    "core": _window(t.core),
+                    "params": params,
+                    "footprints_path": str(ctx.out_dir / feet[t.id]),
+                    "probability_path": str(ctx.out_dir / probs[t.id]),
+                },
+                outputs=(feet[t.id], probs[t.id]),
+                inputs=inputs,
+                params={
+                    "padded": _window(t.padded),
+                    "core": _window(t.core),
+                    "grid": grid.to_dict(),
+                },
+            )
+            for t in tiles
+        ]
+        results = yield [
+            TaskSpec(
+                name="merge",
+                func=segment_merge,
+                kwargs={
+                    "tiles": [str(ctx.out_dir / f) for f in feet.values()],
+                    "crs_wkt": grid.crs,
+                    "out_path": str(ctx.out_dir / OUTPUT),
+                },
+                outputs=(OUTPUT,),
+                inputs=tuple(ctx.out_dir / f for f in feet.values()),
+            ),
+            TaskSpec(
+                name="probability",
+                func=probability_cog,
+                kwargs={
+                    "chunks": [(str(ctx.out_dir / probs[t.id]), _window(t.core)) for t in tiles],
+                    "grid": grid.to_dict(),
+                    "out_path": str(ctx.out_dir / PROBABILITY),
+                },
+                outputs=(PROBABILITY,),
+                inputs=tuple(ctx.out_dir / p for p in probs.values()),
+            ),
+        ]
+        return StageOutput(
+            artifacts={"buildings": OUTPUT, "building_probability": PROBABILITY},
+            summary=results[0].payload.get("summary", {}),
+        )
