@@ -41,6 +41,11 @@ def _registry() -> dict[str, Callable[[], type[BaseModel]]]:
 
         return CrosscheckReport
 
+    def building() -> type[BaseModel]:
+        from pipeline.building import BuildingProperties
+
+        return BuildingProperties
+
     def twin_index() -> type[BaseModel]:
         from pipeline.export.index import TwinIndex
 
@@ -59,6 +64,7 @@ def _registry() -> dict[str, Callable[[], type[BaseModel]]]:
     models: dict[str, Callable[[], type[BaseModel]]] = {
         "workflow.schema.json": workflow,
         "manifest.schema.json": manifest,
+        "building.schema.json": building,
         "building-heights.schema.json": building_heights,
         "crosscheck-report.schema.json": crosscheck_report,
         "twin-index.schema.json": twin_index,

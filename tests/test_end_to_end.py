@@ -25,6 +25,24 @@ def test_sample_then_run_then_rerun_executes_nothing(tmp_path: Path) -> None:
         heights = ndsm.read(1, masked=True)
     # Buildings and trees stand out of the terrain; open ground stays near zero.
     assert np.ma.median(heights) < 0.5 and heights.max() > 3.0
+    # The whole chain ran: footprints, heights, records, twin tiles with valid properties.
+    import json
+
+    import jsonschema
+
+    assert [s.name for s in m.stages] == [
+        "ingest",
+        "tile",
+        "segment",
+        "heights",
+        "crosscheck",
+        "export",
+    ]
+    schema = json.loads((Path(__file__).parents[1] / "schemas/building.schema.json").read_text())
+    features = json.loads((out / m.artifacts["buildings_geojson"]).read_text())["features"]
+    assert len(features) > 0
+    for feature in features:
+        jsonschema.validate(feature["properties"], schema)
     assert main(["run", str(wf), "--workers", "2"]) == 0
     again = Manifest.read(out)
     assert all(s.tasks_executed == 0 and s.tasks_cached == s.tasks_total for s in again.stages)

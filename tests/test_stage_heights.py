@@ -103,6 +103,12 @@ def test_full_chain_to_twin_tiles(sample, tmp_path: Path) -> None:
     geojson = json.loads((res.out_dir / m.artifacts["buildings_geojson"]).read_text())
     buildings = read_layer(res.out_dir / m.artifacts["buildings"], "buildings")
     assert {f["properties"]["id"] for f in geojson["features"]} == set(buildings["id"])
+    # Every published feature's properties follow schemas/building.schema.json.
+    import jsonschema
+
+    schema = json.loads((Path(__file__).parents[1] / "schemas/building.schema.json").read_text())
+    for feature in geojson["features"]:
+        jsonschema.validate(feature["properties"], schema)
     assert tileset["asset"]["version"] == "1.1"
     assert sum(t["building_count"] for t in index["tiles"]) == len(buildings)
     # Every GLB the index names exists, and the export task cached all of them.
