@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 DEMO   ?= demo
 
-.PHONY: demo test lint schemas bench clean system-deps train-model
+.PHONY: demo test lint schemas bench clean system-deps test-system-deps train-model
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -17,6 +17,9 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 system-deps:
 	bash scripts/system-deps.sh
 
+test-system-deps:
+	bash scripts/system-deps.sh --test
+
 # The Khronos glTF Validator (npm), pinned by tools/node/package-lock.json.
 tools/node/node_modules/.package-lock.json: tools/node/package-lock.json
 	npm ci --prefix tools/node --no-audit --no-fund --loglevel=error
@@ -24,7 +27,7 @@ tools/node/node_modules/.package-lock.json: tools/node/package-lock.json
 demo: system-deps $(VENV)/.installed
 	$(BIN)/twin sample $(DEMO)
 	$(BIN)/twin run $(DEMO)/workflow.yaml
-	@echo "the twin is in $(DEMO)/out (see $(DEMO)/out/manifest.json)"
+	@echo "the twin is in $(DEMO)/out/twin (tileset.json, buildings.geojson, tiles/*.glb); run record: $(DEMO)/out/manifest.json"
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check pipeline tests bench
@@ -33,7 +36,7 @@ lint: $(VENV)/.installed
 schemas: $(VENV)/.installed
 	$(BIN)/twin schema --write
 
-test: system-deps $(VENV)/.installed tools/node/node_modules/.package-lock.json
+test: test-system-deps $(VENV)/.installed tools/node/node_modules/.package-lock.json
 	$(BIN)/twin schema --check
 	$(MAKE) lint
 	$(BIN)/python -m pytest -q

@@ -137,6 +137,11 @@ class Tile:
         return tuple(window_bounds(self.padded, grid.transform))  # type: ignore[return-value]
 
 
+def window_tuple(window: Window) -> tuple[int, int, int, int]:
+    """(col_off, row_off, width, height) of a whole-pixel window, as plain ints (JSON-able)."""
+    return (int(window.col_off), int(window.row_off), int(window.width), int(window.height))
+
+
 def make_tiles(grid: WorkingGrid, *, tile_size_m: float, overlap_m: float) -> list[Tile]:
     """Partition ``grid`` into tiles of ``tile_size_m`` (metres) padded by ``overlap_m``.
 

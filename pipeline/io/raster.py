@@ -73,22 +73,27 @@ def _open(path: Path) -> rasterio.DatasetReader:
         raise InputIOError(f"not a readable GeoTIFF/raster (GDAL: {exc})", path=path) from None
 
 
-def _preview(src: rasterio.DatasetReader, path: Path, bands: list[int]) -> np.ma.MaskedArray:
-    """A decimated read of ``bands`` plus the last block row (truncated files fail there)."""
-    scale = max(src.width, src.height) / _PREVIEW_PX
-    shape = (
-        len(bands),
-        max(1, int(src.height / max(scale, 1))),
-        max(1, int(src.width / max(scale, 1))),
-    )
+def _preview(
+    src: rasterio.DatasetReader, path: Path, bands: list[int]
+) -> tuple[np.ma.MaskedArray, np.ndarray]:
+    """Every k-th pixel of ``bands`` (at most ~``_PREVIEW_PX`` a side) and of the dataset mask.
+
+    Reads the raster in full-width strips one block high, so every block is decoded exactly once
+    (GDAL's decimated ``out_shape`` read decoded blocks many times: 23 s against 1 s for a
+    4000 x 4000 RGBA orthophoto) and a truncated file fails on its first missing block.
+    """
+    step = max(1, -(-max(src.width, src.height) // _PREVIEW_PX))
+    block_h = src.block_shapes[0][0]
+    parts, masks = [], []
     try:
-        data = src.read(bands, out_shape=shape, masked=True)
-        block_h = src.block_shapes[0][0]
-        last = Window(0, max(0, src.height - block_h), src.width, min(block_h, src.height))
-        src.read(bands[0], window=last)
+        for row in range(0, src.height, block_h):
+            window = Window(0, row, src.width, min(block_h, src.height - row))
+            first = (-row) % step  # keep rows that are multiples of step in the full raster
+            parts.append(src.read(bands, window=window, masked=True)[:, first::step, ::step])
+            masks.append(src.dataset_mask(window=window)[first::step, ::step])
     except RasterioError as exc:
         raise InputIOError(f"corrupt or truncated raster (GDAL: {exc})", path=path) from None
-    return data
+    return np.ma.concatenate(parts, axis=1), np.concatenate(masks, axis=0) > 0
 
 
 _EPSG_NAME = re.compile(r"EPSG[:\s]*(\d{4,6})", re.IGNORECASE)
@@ -238,8 +243,7 @@ def _inspect_imagery(src: rasterio.DatasetReader, path: Path, common: dict) -> R
             "expected RGB or RGBA",
             path=path,
         )
-    preview = _preview(src, path, list(dict.fromkeys(rgb)))
-    mask = src.dataset_mask(out_shape=preview.shape[1:]) > 0
+    preview, mask = _preview(src, path, list(dict.fromkeys(rgb)))
     if not mask.any():
         raise InputDataError("orthophoto holds no valid pixel (all masked or alpha 0)", path=path)
     rescale = None
@@ -261,7 +265,7 @@ def _inspect_elevation(
     role = common["role"]
     if not np.issubdtype(np.dtype(src.dtypes[0]), np.number):
         raise InputDataError(f"{role} data type {src.dtypes[0]}; expected numbers", path=path)
-    preview = _preview(src, path, [1])
+    preview, _ = _preview(src, path, [1])
     if preview.mask.all() and _all_nodata(src, path):
         raise InputDataError(f"the {role} raster holds no valid pixel (all nodata)", path=path)
     unit, source, vertical_crs = _vertical_unit(crs, declared)

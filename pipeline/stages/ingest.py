@@ -31,7 +31,7 @@ from rasterio.windows import transform as window_transform
 from pipeline.config import Workflow
 from pipeline.constants import ELEVATION_NODATA, WORK_DIR
 from pipeline.errors import InputIOError
-from pipeline.grid import WorkingGrid, make_tiles
+from pipeline.grid import WorkingGrid, make_tiles, window_tuple
 from pipeline.io.cog import GDAL_ENV, mosaic_to_cog, write_geotiff
 from pipeline.io.raster import RasterInfo
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
@@ -43,7 +43,6 @@ from pipeline.stages.ingest_pointcloud import (
     rasterise_point_cloud,
     single_file,
     spill_name,
-    window_tuple,
 )
 from pipeline.stages.survey import Survey, prepare_survey
 

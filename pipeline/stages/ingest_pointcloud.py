@@ -18,7 +18,7 @@ import numpy as np
 from rasterio.windows import Window
 
 from pipeline.constants import WORK_DIR
-from pipeline.grid import Tile, WorkingGrid
+from pipeline.grid import Tile, WorkingGrid, window_tuple
 from pipeline.pointcloud import (
     SPILL_DTYPE,
     PointCloudParams,
@@ -100,10 +100,6 @@ def rasterise_point_cloud(
         rgba[3] = np.where(valid, 255, 0)
         out["ortho"] = rgba
     return out
-
-
-def window_tuple(w: Window) -> tuple[int, int, int, int]:
-    return (int(w.col_off), int(w.row_off), int(w.width), int(w.height))
 
 
 def chunk_point_cloud_args(

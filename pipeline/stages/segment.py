@@ -27,7 +27,7 @@ from rasterio.windows import transform as window_transform
 
 from pipeline.config import SegmentStageParams, Workflow
 from pipeline.constants import ELEVATION_NODATA, WORK_DIR
-from pipeline.grid import WorkingGrid, make_tiles
+from pipeline.grid import WorkingGrid, make_tiles, window_tuple
 from pipeline.io.atomic import write_bytes_atomic
 from pipeline.io.cog import GDAL_ENV, mosaic_to_cog, write_geotiff
 from pipeline.io.vector import write_gpkg
@@ -143,10 +143,6 @@ def probability_cog(
     return {}
 
 
-def _window(w: Window) -> tuple[int, int, int, int]:
-    return (int(w.col_off), int(w.row_off), int(w.width), int(w.height))
-
-
 class SegmentStage:
     """Working-grid rasters -> building footprints (role ``buildings``), probability COG."""
 
@@ -176,8 +172,8 @@ class SegmentStage:
                 kwargs={
                     "rasters": rasters,
                     "grid": grid.to_dict(),
-                    "padded": _window(t.padded),
-                    "core": _window(t.core),
+                    "padded": window_tuple(t.padded),
+                    "core": window_tuple(t.core),
                     "params": params,
                     "footprints_path": str(ctx.out_dir / feet[t.id]),
                     "probability_path": str(ctx.out_dir / probs[t.id]),
@@ -185,8 +181,8 @@ class SegmentStage:
                 outputs=(feet[t.id], probs[t.id]),
                 inputs=inputs,
                 params={
-                    "padded": _window(t.padded),
-                    "core": _window(t.core),
+                    "padded": window_tuple(t.padded),
+                    "core": window_tuple(t.core),
                     "grid": grid.to_dict(),
                 },
             )
@@ -208,7 +204,9 @@ class SegmentStage:
                 name="probability",
                 func=probability_cog,
                 kwargs={
-                    "chunks": [(str(ctx.out_dir / probs[t.id]), _window(t.core)) for t in tiles],
+                    "chunks": [
+                        (str(ctx.out_dir / probs[t.id]), window_tuple(t.core)) for t in tiles
+                    ],
                     "grid": grid.to_dict(),
                     "out_path": str(ctx.out_dir / PROBABILITY),
                 },

@@ -10,17 +10,13 @@ from collections.abc import Mapping
 from typing import Any
 
 from pipeline.config import Workflow
-from pipeline.grid import Tile, WorkingGrid, make_tiles
+from pipeline.grid import Tile, WorkingGrid, make_tiles, window_tuple
 from pipeline.io.atomic import write_json_atomic
 from pipeline.manifest import TileRecord
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 
 TILES_PATH = "tiles.json"
-
-
-def _window(w: Any) -> tuple[int, int, int, int]:
-    return (int(w.col_off), int(w.row_off), int(w.width), int(w.height))
 
 
 def tile_records(grid: WorkingGrid, tiles: list[Tile]) -> list[TileRecord]:
@@ -31,7 +27,7 @@ def tile_records(grid: WorkingGrid, tiles: list[Tile]) -> list[TileRecord]:
             col=t.col,
             core_bounds=t.core_bounds(grid),
             padded_bounds=t.padded_bounds(grid),
-            core_window=_window(t.core),
+            core_window=window_tuple(t.core),
         )
         for t in tiles
     ]
@@ -48,7 +44,7 @@ def write_tile_index(
         "tile_size_m": tile_size_m,
         "overlap_m": overlap_m,
         "tiles": [
-            {**rec.model_dump(mode="json"), "padded_window": _window(t.padded)}
+            {**rec.model_dump(mode="json"), "padded_window": window_tuple(t.padded)}
             for rec, t in zip(tile_records(wg, tiles), tiles, strict=True)
         ],
     }
