@@ -89,8 +89,9 @@ def _preview(
         for row in range(0, src.height, block_h):
             window = Window(0, row, src.width, min(block_h, src.height - row))
             first = (-row) % step  # keep rows that are multiples of step in the full raster
-            parts.append(src.read(bands, window=window, masked=True)[:, first::step, ::step])
-            masks.append(src.dataset_mask(window=window)[first::step, ::step])
+            # copy(): a strided view would keep the whole strip alive
+            parts.append(src.read(bands, window=window, masked=True)[:, first::step, ::step].copy())
+            masks.append(src.dataset_mask(window=window)[first::step, ::step].copy())
     except RasterioError as exc:
         raise InputIOError(f"corrupt or truncated raster (GDAL: {exc})", path=path) from None
     return np.ma.concatenate(parts, axis=1), np.concatenate(masks, axis=0) > 0
