@@ -9,6 +9,3 @@ BBox: TypeAlias = tuple[float, float, float, float]
 
 RasterRole: TypeAlias = Literal["orthophoto", "dsm", "dtm"]
 VerticalUnit: TypeAlias = Literal["metre", "foot", "us_survey_foot"]
-StageName: TypeAlias = Literal[
-    "ingest", "tile", "segment", "heights", "crosscheck", "export", "validate-registrations"
-]
