@@ -22,11 +22,11 @@ def format_summary(result: RunResult) -> str:
             f"{s.tasks_cached:>7} {s.seconds:>8.1f}"
         )
     for s in m.stages:
-        if s.summary:
-            lines.append(
-                f"  {s.name}: "
-                + ", ".join(f"{k} {v}" for k, v in s.summary.items() if not isinstance(v, dict))
-            )
+        if "line" in s.summary:  # the stage wrote its own one-line summary
+            lines.append(f"  {s.summary['line']}")
+        elif s.summary:
+            counts = ", ".join(f"{k} {v}" for k, v in s.summary.items() if not isinstance(v, dict))
+            lines.append(f"  {s.name}: {counts}")
     lines.append("  artefacts")
     for role, rel in m.artifacts.items():
         lines.append(f"    {role:<20} {rel}")
