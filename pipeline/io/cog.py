@@ -11,6 +11,7 @@ import rasterio
 import rasterio.shutil
 from affine import Affine
 
+from pipeline.grid import WorkingGrid
 from pipeline.io.atomic import atomic_path
 from pipeline.io.overviews import Resample, build_level, level_sizes
 
@@ -106,10 +107,7 @@ def mosaic_to_cog(
     chunks: Sequence[tuple[Path, tuple[int, int, int, int]]],
     out_path: Path,
     *,
-    crs_wkt: str,
-    transform: Affine,
-    width: int,
-    height: int,
+    grid: WorkingGrid,
     dtype: str,
     bands: int,
     nodata: float | None,
@@ -120,14 +118,20 @@ def mosaic_to_cog(
 ) -> None:
     """Assemble non-overlapping chunk GeoTIFFs into one COG at ``out_path``, atomically.
 
-    ``chunks`` pairs each file with its (col_off, row_off, width, height) in the full grid.
+    ``chunks`` pairs each file with its (col_off, row_off, width, height) in ``grid``.
     The full resolution streams from a VRT of the chunks; overviews (``resample``: average or
     nearest for categorical layers) are built level by level in bounded windows
     (:mod:`pipeline.io.overviews`) and handed to the COG driver as the VRT's own overviews.
     Memory depends on the block and window sizes and GDAL_CACHEMAX, not on the grid size.
     """
+    width, height = grid.width, grid.height
     common = dict(
-        crs_wkt=crs_wkt, transform=transform, dtype=dtype, bands=bands, nodata=nodata, alpha=alpha
+        crs_wkt=grid.crs,
+        transform=grid.transform,
+        dtype=dtype,
+        bands=bands,
+        nodata=nodata,
+        alpha=alpha,
     )
     with atomic_path(out_path) as tmp:
         base = tmp.with_suffix(".vrt")

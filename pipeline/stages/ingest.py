@@ -74,24 +74,35 @@ def _imagery_resampling(name: str, src_res: float, dst_res: float) -> Resampling
     return Resampling[name]
 
 
+def _warped(
+    src: rasterio.DatasetReader, source: Mapping[str, Any], grid: WorkingGrid, **options: Any
+) -> WarpedVRT:
+    """``src`` as seen on the working grid (its CRS as normalised by the input checks)."""
+    return WarpedVRT(
+        src,
+        src_crs=source["crs_wkt"],
+        crs=grid.crs,
+        transform=grid.transform,
+        width=grid.width,
+        height=grid.height,
+        **options,
+    )
+
+
 def _warp_elevation(
     source: Mapping[str, Any], grid: WorkingGrid, window: Window, resampling: str
 ) -> np.ma.MaskedArray:
-    with (
-        rasterio.open(source["path"]) as src,
-        WarpedVRT(
+    with rasterio.open(source["path"]) as src:
+        nodata = ELEVATION_NODATA if src.nodata is None else src.nodata
+        with _warped(
             src,
-            src_crs=source["crs_wkt"],
-            crs=grid.crs,
-            transform=grid.transform,
-            width=grid.width,
-            height=grid.height,
+            source,
+            grid,
             resampling=Resampling[resampling],
             src_nodata=src.nodata,
-            nodata=ELEVATION_NODATA if src.nodata is None else src.nodata,
-        ) as vrt,
-    ):
-        data = vrt.read(1, window=window, masked=True).astype("float64")
+            nodata=nodata,
+        ) as vrt:
+            data = vrt.read(1, window=window, masked=True).astype("float64")
     data = data * source["band_scale"] + source["band_offset"]
     return (data * source["scale_to_m"]).astype("float32")
 
@@ -101,15 +112,7 @@ def _warp_imagery(
 ) -> np.ndarray:
     with rasterio.open(source["path"]) as src:
         method = _imagery_resampling(resampling, min(source["resolution"]), grid.resolution_m)
-        with WarpedVRT(
-            src,
-            src_crs=source["crs_wkt"],
-            crs=grid.crs,
-            transform=grid.transform,
-            width=grid.width,
-            height=grid.height,
-            resampling=method,
-        ) as vrt:
+        with _warped(src, source, grid, resampling=method) as vrt:
             rgb = vrt.read(list(source["rgb_bands"]), window=window)
             valid = vrt.dataset_mask(window=window) > 127
     if source["rescale"] is not None:
@@ -202,10 +205,7 @@ def ingest_mosaic(
     mosaic_to_cog(
         [(Path(p), w) for p, w in chunks],
         Path(out_path),
-        crs_wkt=wg.crs,
-        transform=wg.transform,
-        width=wg.width,
-        height=wg.height,
+        grid=wg,
         dtype=dtype,
         bands=bands,
         nodata=nodata,

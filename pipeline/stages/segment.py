@@ -128,14 +128,10 @@ def probability_cog(
     grid: Mapping[str, Any],
     out_path: str,
 ) -> dict[str, Any]:
-    wg = WorkingGrid.from_dict(dict(grid))
     mosaic_to_cog(
         [(Path(p), w) for p, w in chunks],
         Path(out_path),
-        crs_wkt=wg.crs,
-        transform=wg.transform,
-        width=wg.width,
-        height=wg.height,
+        grid=WorkingGrid.from_dict(dict(grid)),
         dtype="float32",
         bands=1,
         nodata=ELEVATION_NODATA,
