@@ -1,7 +1,9 @@
 """Cache keys and cache records.
 
-Key of a task = SHA-256 of (pipeline version, stage, task name, the stage's parameters, the
-task's own parameters, the SHA-256 of every input file). A record ``OUT/.cache/STAGE/NAME.json``
+Key of a task = SHA-256 of (pipeline version, a fingerprint of the installed pipeline code and
+bundled models, stage, task name, the stage's parameters, the task's own parameters, the SHA-256
+of every input file). The code fingerprint makes a changed checkout (same version string) rerun
+its tasks instead of reusing outputs made by other code. A record ``OUT/.cache/STAGE/NAME.json``
 holds the key and the checksums of the outputs; the task is a hit when the key matches and every
 output still has its checksum. Records are written only after the outputs are in place.
 """
@@ -11,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Mapping
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +21,24 @@ from pipeline.constants import CACHE_DIR
 from pipeline.io.atomic import write_json_atomic
 from pipeline.io.checksum import file_stamp, sha256_file
 from pipeline.runner.tasks import TaskResult
+
+
+@lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """SHA-256 over the pipeline package's source files and bundled models (path and bytes).
+
+    Computed once per process (about 200 small files, a few milliseconds).
+    """
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    files = sorted(
+        p for p in root.rglob("*") if p.is_file() and p.suffix in {".py", ".onnx", ".yaml"}
+    )
+    for path in files:
+        h.update(path.relative_to(root).as_posix().encode())
+        h.update(b"\0")
+        h.update(sha256_file(path).encode())
+    return h.hexdigest()
 
 
 def cache_key(
@@ -31,6 +52,7 @@ def cache_key(
 ) -> str:
     doc = {
         "version": version,
+        "code": code_fingerprint(),
         "stage": stage,
         "task": task,
         "stage_params": stage_params,
