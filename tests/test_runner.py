@@ -55,6 +55,18 @@ def test_second_run_executes_no_task(survey: Path) -> None:
     assert all(s.tasks_cached == s.tasks_total > 0 for s in second.stages)
 
 
+def test_changed_pipeline_code_reruns_every_task(
+    survey: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from pipeline.runner import cache
+
+    run(survey, OPTS)
+    # Another checkout of the code under the same version string: nothing may be reused.
+    monkeypatch.setattr(cache, "code_fingerprint", lambda: "0" * 64)
+    assert _executed(run(survey, OPTS).manifest) == {"ingest": 20, "tile": 1}
+    assert _executed(run(survey, OPTS).manifest) == {"ingest": 0, "tile": 0}
+
+
 def test_changing_one_stage_parameter_reruns_that_stage_only(survey: Path) -> None:
     run(survey, OPTS)
     _edit(survey, tiling={"tile_size_m": 30.0})
