@@ -100,6 +100,14 @@ class Inputs(StrictModel):
         default_factory=RecordsMapping,
         description="Which layer and fields of `records` hold the id, height and storeys.",
     )
+    registrations: WorkflowPath | None = Field(
+        None,
+        description=(
+            "AR object registrations JSON (docs/ar.md) to check against the exported twin "
+            "(stage `validate-registrations`, report `reports/registrations.json`). Without "
+            "it that stage is skipped."
+        ),
+    )
 
     @model_validator(mode="after")
     def _elevations_given(self) -> Inputs:

@@ -7,6 +7,7 @@ from pipeline.runner.run import RunResult
 
 def format_summary(result: RunResult) -> str:
     m = result.manifest
+    width = max([12, *(len(s.name) for s in m.stages)])
     lines = [
         f"twin-pipeline {m.pipeline_version}: {m.status} in {result.seconds:.1f} s",
         f"  output     {result.out_dir}",
@@ -14,11 +15,11 @@ def format_summary(result: RunResult) -> str:
         f"{m.grid.resolution_m:g} m, {len(m.tiles)} tiles"
         if m.grid
         else "",
-        "  stage        status   tasks  run  cached  seconds",
+        f"  {'stage':<{width}} status   tasks  run  cached  seconds",
     ]
     for s in m.stages:
         lines.append(
-            f"  {s.name:<12} {s.status:<8} {s.tasks_total:>5} {s.tasks_executed:>4} "
+            f"  {s.name:<{width}} {s.status:<8} {s.tasks_total:>5} {s.tasks_executed:>4} "
             f"{s.tasks_cached:>7} {s.seconds:>8.1f}"
         )
     for s in m.stages:

@@ -52,7 +52,7 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
     b = generate_sample(tmp_path / "b", seed=5, extent_m=80, gsd_m=0.5)
     c = generate_sample(tmp_path / "c", seed=6, extent_m=80, gsd_m=0.5)
     ha, hb, hc = _hashes(a.dsm.parent), _hashes(b.dsm.parent), _hashes(c.dsm.parent)
-    assert len(ha) == 7
+    assert len(ha) == 9
     assert ha == hb
     assert ha["dsm.tif"] != hc["dsm.tif"]
     assert ha["truth/buildings.geojson"] != hc["truth/buildings.geojson"]
@@ -66,8 +66,10 @@ def test_files_only_final_names(sample: SamplePaths) -> None:
         "dtm.tif",
         "odm_orthophoto.tif",
         "records.geojson",
+        "registrations.json",
         "truth/buildings.geojson",
         "truth/discrepancies.json",
+        "truth/registrations.json",
         "workflow.yaml",
     ]
 
@@ -117,6 +119,7 @@ def test_workflow_yaml(sample: SamplePaths) -> None:
             "dtm": "dtm.tif",
             "records": "records.geojson",
             "records_mapping": {"id_field": "record_id"},
+            "registrations": "registrations.json",
         },
         "tiling": {"tile_size_m": 80.0, "overlap_m": 8.0},
         "stages": {"export": {"geoid_grid": "egm96_15.gtx"}},

@@ -6,8 +6,11 @@ invalid input raises :class:`pipeline.errors.UserInputError` (the main CLI maps 
 ``twin ar correct OBSERVATION``: JSON result on standard output; exit 0 when corrected, 1 when
 the estimator refused (the JSON says why).
 
-``twin ar validate REGISTRATIONS``: JSON report on standard output or ``--report PATH``; exit 0
-when no object fails, 1 when any fails. Only the checks that need no twin are implemented.
+``twin ar validate REGISTRATIONS [--twin OUT]``: JSON report on standard output or ``--report
+PATH``; exit 0 when no object fails, 1 when any fails (twin checks skipped without ``--twin``).
+
+``twin ar place REGISTRATIONS --twin OUT``: the nearest passing position of each failing
+object; exit 0 when every failing object got one, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ def register(
         "  twin ar validate registrations.json --report report.json",
         formatter_class=fmt,
     )
-    sub = ar.add_subparsers(dest="ar_command", metavar="{correct,validate}")
+    sub = ar.add_subparsers(dest="ar_command", metavar="{correct,validate,place}")
     sub.required = True
     c = sub.add_parser(
         "correct",
@@ -65,30 +68,94 @@ def register(
     c.set_defaults(func=run_correct)
     v = sub.add_parser(
         "validate",
-        help="check AR object registrations (coordinates, units, three-point fit, overlaps)",
+        help="check AR object registrations (coordinates, three-point fit, overlaps, and "
+        "against the twin: coverage, base, buildings, visibility)",
         description="Validate AR object registrations; JSON report (exit 0 none fails, 1 any "
-        "fails, 2 unreadable input). Checks against the twin are reported as skipped for now.",
-        epilog="examples:\n  twin ar validate registrations.json\n"
-        "  twin ar validate registrations.json --report report.json",
+        "fails, 2 unreadable input). Without --twin the twin checks are reported as skipped.",
+        epilog="examples:\n  twin ar validate registrations.json --twin out\n"
+        "  twin ar validate registrations.json --twin out --report report.json",
         formatter_class=fmt,
         parents=list(parents),
     )
-    v.add_argument("registrations", type=Path, help="Registrations JSON (see docs/ar.md)")
-    v.add_argument("--report", type=Path, default=None, help="write the report here, not stdout")
+    _registration_args(v)
     v.set_defaults(func=run_validate)
+    pl = sub.add_parser(
+        "place",
+        help="propose, for each failing object, the nearest position that passes",
+        description="Validate against the twin, then search the nearest passing position of "
+        "each failing object (smallest displacement, ENU metres); JSON to standard output or "
+        "--report (exit 0 every failing object placed, 1 some could not be, 2 unreadable "
+        "input).",
+        epilog="examples:\n  twin ar place registrations.json --twin out\n"
+        "  twin ar place registrations.json --twin out --radius 30 --report placed.json",
+        formatter_class=fmt,
+        parents=list(parents),
+    )
+    _registration_args(pl, twin_required=True)
+    pl.add_argument("--radius", type=float, default=20.0, help="search radius, metres (default 20)")
+    pl.set_defaults(func=run_place)
 
 
-def run_validate(args: argparse.Namespace) -> int:
-    """Handler of ``twin ar validate``; returns the exit code."""
+def _registration_args(p: argparse.ArgumentParser, *, twin_required: bool = False) -> None:
+    p.add_argument("registrations", type=Path, help="Registrations JSON (see docs/ar.md)")
+    p.add_argument(
+        "--twin",
+        type=Path,
+        default=None,
+        required=twin_required,
+        help="pipeline OUT folder (or its twin/ folder) to check against",
+    )
+    p.add_argument(
+        "--geoid",
+        type=Path,
+        default=None,
+        help="geoid grid for orthometric heights (default: the registrations' geoid_grid, "
+        "else the grid the twin was exported with)",
+    )
+    p.add_argument("--report", type=Path, default=None, help="write the report here, not stdout")
+
+
+def _load_registrations(args: argparse.Namespace) -> tuple[Registrations, object, Path | None]:
     reg = load_json_model(args.registrations, Registrations)
     assert isinstance(reg, Registrations)
-    report = _finite(validate_registrations(reg))
+    geoid = args.geoid
+    if geoid is None and reg.geoid_grid is not None:
+        geoid = Path(reg.geoid_grid)
+        if not geoid.is_absolute():  # relative to the registrations file
+            geoid = Path(args.registrations).resolve().parent / geoid
+    twin = None
+    if args.twin is not None:
+        from pipeline.ar.twin import Twin
+
+        twin = Twin.open(args.twin)
+    return reg, twin, geoid
+
+
+def _emit(args: argparse.Namespace, report: dict) -> None:
+    report = _finite(report)
     if args.report is not None:
         write_json_atomic(args.report, report)
     else:
         json.dump(report, sys.stdout, indent=2, allow_nan=False)
         sys.stdout.write("\n")
+
+
+def run_validate(args: argparse.Namespace) -> int:
+    """Handler of ``twin ar validate``; returns the exit code."""
+    reg, twin, geoid = _load_registrations(args)
+    report = validate_registrations(reg, twin, geoid_grid=geoid)  # type: ignore[arg-type]
+    _emit(args, report)
     return 1 if report["summary"]["fail"] else 0
+
+
+def run_place(args: argparse.Namespace) -> int:
+    """Handler of ``twin ar place``; returns the exit code."""
+    from pipeline.ar.place import place_registrations
+
+    reg, twin, geoid = _load_registrations(args)
+    report = place_registrations(reg, twin, geoid_grid=geoid, radius_m=args.radius)  # type: ignore[arg-type]
+    _emit(args, report)
+    return 1 if report["summary"]["not_found"] or report["summary"]["not_movable"] else 0
 
 
 def run_correct(args: argparse.Namespace) -> int:

@@ -1,24 +1,32 @@
-"""Validation of AR object registrations (``twin ar validate``), the checks that need no twin.
+"""Validation of AR object registrations (``twin ar validate``).
 
 Per object, a list of checks, each ``{"check", "status": pass|warn|fail|skipped, "value",
-"reason"}``; the object's status is the worst of them (``skipped`` does not count).
+"reason"}`` (some add ``"detail"``); the object's status is the worst of them (``skipped``
+does not count).
 
-Implemented here: coordinates (range, swapped lat/lon, radians), units of ``size_m`` and of
-the three-point object points, three-point registration (residuals, scale, tilt, collinear,
+Without a twin: coordinates (range, swapped lat/lon, radians), units of ``size_m`` and of the
+three-point object points, three-point registration (residuals, scale, tilt, collinear,
 mirror, redundancy), distance to the other objects (swapped lat/lon that stays in range), and
-overlap with the other objects (oriented boxes). Checks against the twin (coverage, base vs
-DTM or roof, building penetration, visibility) are reported as ``skipped`` until the twin
-tiles are readable here.
+overlap with the other objects (oriented boxes).
+
+With a twin (:class:`~pipeline.ar.twin.Twin`): ``coverage``, ``base`` (against the DTM for
+ground objects; the roof under it for roof objects; clearance above ground and roofs for
+airborne ones; distance to the nearest facade for facade ones), ``buildings`` (penetration
+depth into building volumes) and ``visibility`` (ray casting). They are in
+:mod:`pipeline.ar.twin_checks` (thresholds there, documented in docs/ar.md).
 
 Heights for three-point residuals and overlaps are compared within one ``height_ref``: the
 geoid undulation is constant to well below a millimetre over an object, so orthometric heights
-need no grid for these relative checks.
+need no grid for these relative checks. The twin checks work on ellipsoidal heights (the
+twin's height model; orthometric registrations need the registrations' ``geoid_grid`` or the
+grid the twin was exported with).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Literal
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
 
 import cv2
 import numpy as np
@@ -27,6 +35,9 @@ from numpy.typing import NDArray
 from pipeline.ar.frames import LocalENU
 from pipeline.ar.models import RegisteredObject, Registrations
 from pipeline.ar.three_point import RegistrationError, register_points
+
+if TYPE_CHECKING:
+    from pipeline.ar.twin import Twin
 
 Status = Literal["pass", "warn", "fail", "skipped"]
 _RANK = {"skipped": -1, "pass": 0, "warn": 1, "fail": 2}
@@ -47,12 +58,16 @@ class Check:
     status: Status
     value: Any = None
     reason: str = ""
+    detail: Any = None
 
     def to_dict(self) -> dict[str, Any]:
         v = self.value
-        if isinstance(v, float):
-            v = round(v, 6)
-        return {"check": self.check, "status": self.status, "value": v, "reason": self.reason}
+        if isinstance(v, float | np.floating):
+            v = round(float(v), 6)
+        out = {"check": self.check, "status": self.status, "value": v, "reason": self.reason}
+        if self.detail is not None:
+            out["detail"] = self.detail
+        return out
 
 
 def _points(obj: RegisteredObject) -> list[tuple[float, float]]:
@@ -225,10 +240,24 @@ def check_overlaps(objects: list[RegisteredObject], bases: list) -> dict[str, li
     return out
 
 
-def validate_registrations(reg: Registrations) -> dict[str, Any]:
-    """Run the checks; returns the JSON-ready report ``{"objects": [...], "summary": {...}}``."""
+def validate_registrations(
+    reg: Registrations, twin: Twin | None = None, *, geoid_grid: str | Path | None = None
+) -> dict[str, Any]:
+    """Run the checks; returns the JSON-ready report ``{"objects": [...], "summary": {...}}``.
+
+    Parameters
+    ----------
+    reg:
+        The registrations.
+    twin:
+        The exported twin (:meth:`Twin.open`); without it the twin checks are ``skipped``.
+    geoid_grid:
+        Geoid grid for orthometric registration heights (default: ``reg.geoid_grid``, else
+        the grid the twin was exported with).
+    """
     per: dict[str, list[Check]] = {}
     bases = []
+    fits = []
     for obj in reg.objects:
         checks = [check_coordinates(obj), check_units(obj)]
         fit = None
@@ -236,16 +265,52 @@ def validate_registrations(reg: Registrations) -> dict[str, Any]:
             tp_checks, fit = check_three_point(obj)
             checks += tp_checks
         bases.append(_base(obj, fit) if checks[0].status != "fail" else None)
+        fits.append(fit)
         per[obj.id] = checks
-    for oid, extra in check_overlaps(reg.objects, bases).items():
+    ctx = None
+    overlap_bases = bases
+    if twin is not None:
+        from pipeline.ar.twin_checks import TwinContext
+
+        ctx = TwinContext.build(twin, geoid_grid or reg.geoid_grid)
+        # With the twin every height can be made ellipsoidal, so objects given with
+        # different height_ref values are compared too.
+        overlap_bases = [ctx.ellipsoidal_base(b) for b in bases]
+    for oid, extra in check_overlaps(reg.objects, overlap_bases).items():
         per[oid] += extra
-    why = "needs the twin tiles (export stage); not implemented yet"
     objs = []
-    for obj in reg.objects:
-        checks = per[obj.id] + [Check(c, "skipped", None, why) for c in TWIN_CHECKS]
+    for obj, base, fit in zip(reg.objects, bases, fits, strict=True):
+        checks = per[obj.id]
+        if ctx is None:
+            why = "needs the twin: give --twin OUT"
+            checks += [Check(c, "skipped", None, why) for c in TWIN_CHECKS]
+        elif base is None or (obj.three_point is not None and fit is None):
+            why = "no usable position (see the checks above)"
+            checks += [Check(c, "skipped", None, why) for c in TWIN_CHECKS]
+        else:
+            checks += ctx.object_checks(obj, base, fit)
         if not any(c.check == "overlap" for c in checks):
             checks.append(Check("overlap", "pass", 0.0, "no overlap with other objects"))
-        status = max((c.status for c in checks), key=lambda s: _RANK[s])
-        objs.append({"id": obj.id, "status": status, "checks": [c.to_dict() for c in checks]})
-    counts = {s: sum(o["status"] == s for o in objs) for s in ("pass", "warn", "fail")}
-    return {"objects": objs, "summary": counts}
+        objs.append(_object_report(obj.id, checks))
+    return {"objects": objs, "summary": summarise(objs)}
+
+
+def _object_report(oid: str, checks: list[Check]) -> dict[str, Any]:
+    status = max((c.status for c in checks), key=lambda s: _RANK[s])
+    return {"id": oid, "status": status, "checks": [c.to_dict() for c in checks]}
+
+
+def summarise(objs: list[dict[str, Any]]) -> dict[str, int]:
+    """Pass/warn/fail counts of object reports."""
+    return {s: sum(o["status"] == s for o in objs) for s in ("pass", "warn", "fail")}
+
+
+def finite(o: object) -> object:
+    """NaN/inf -> None (recursively), so a report is strict JSON."""
+    if isinstance(o, float):
+        return o if o == o and abs(o) != float("inf") else None
+    if isinstance(o, dict):
+        return {k: finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [finite(v) for v in o]
+    return o

@@ -21,6 +21,7 @@ from pipeline.sample.grid import Grid
 from pipeline.sample.noise import stream_key, value_noise
 from pipeline.sample.ortho import colourise, lambert, sun_vector
 from pipeline.sample.records import KINDS, make_records, record_features
+from pipeline.sample.registrations import expected_outcomes, make_registrations
 from pipeline.sample.render import TREE, Surface, render_rows
 from pipeline.sample.roofs import rasterise_roof
 from pipeline.sample.scene import Scene, make_scene, streams
@@ -52,6 +53,8 @@ class SamplePaths:
     records: Path
     truth_buildings: Path
     truth_discrepancies: Path
+    registrations: Path
+    truth_registrations: Path
     workflow: Path
 
 
@@ -147,6 +150,7 @@ def _workflow_text(seed: int, extent_m: float) -> str:
         "  records: records.geojson\n"
         "  records_mapping:\n"
         "    id_field: record_id\n"
+        "  registrations: registrations.json\n"
         "tiling:\n"
         f"  tile_size_m: {tile!r}\n"
         "  overlap_m: 8.0\n"
@@ -242,6 +246,8 @@ def generate_sample(
         records=out / "records.geojson",
         truth_buildings=out / "truth" / "buildings.geojson",
         truth_discrepancies=out / "truth" / "discrepancies.json",
+        registrations=out / "registrations.json",
+        truth_registrations=out / "truth" / "registrations.json",
         workflow=out / "workflow.yaml",
     )
     rcrs = CRS.from_user_input("{}:{}".format(*pcrs.to_authority()))
@@ -315,5 +321,8 @@ def generate_sample(
             "discrepancies": disc,
         },
     )
+    registrations = make_registrations(scene, crs_id)
+    write_json(paths.registrations, registrations)
+    write_json(paths.truth_registrations, expected_outcomes(registrations))
     write_text(paths.workflow, _workflow_text(seed, extent))
     return paths

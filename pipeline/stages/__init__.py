@@ -4,11 +4,12 @@ from pipeline.stages.crosscheck import CrosscheckStage
 from pipeline.stages.export import ExportStage
 from pipeline.stages.heights import HeightsStage
 from pipeline.stages.ingest import IngestStage
+from pipeline.stages.registrations import ValidateRegistrationsStage
 from pipeline.stages.segment import SegmentStage
 from pipeline.stages.tile import TileStage
 
-#: Every implemented stage, in DAG order. validate-registrations (pipeline.ar) follows once
-#: the registration checks read the twin.
+#: Every implemented stage, in DAG order. ``validate-registrations`` plans no task without
+#: ``inputs.registrations``.
 STAGES = (
     IngestStage(),
     TileStage(),
@@ -16,6 +17,7 @@ STAGES = (
     HeightsStage(),
     CrosscheckStage(),
     ExportStage(),
+    ValidateRegistrationsStage(),
 )
 
 __all__ = [
@@ -26,4 +28,5 @@ __all__ = [
     "IngestStage",
     "SegmentStage",
     "TileStage",
+    "ValidateRegistrationsStage",
 ]

@@ -246,6 +246,14 @@ def prepare_survey(
                 "records file not found", path=inputs.records, field="inputs.records"
             )
         others["records"] = inputs.records
+    if inputs.registrations is not None:
+        if not inputs.registrations.is_file():
+            raise InputIOError(
+                "registrations file not found",
+                path=inputs.registrations,
+                field="inputs.registrations",
+            )
+        others["registrations"] = inputs.registrations
     crs = _working_crs(workflow, infos, pc)
     if not crs.is_projected:
         raise UserInputError("working CRS is not projected", field="crs")
