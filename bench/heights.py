@@ -58,7 +58,18 @@ def _run_one(method: str, data: Path, result: Path) -> None:
     gdf = gpd.read_file(data / "footprints.gpkg")
     stats = ["median", "percentile_70", "percentile_90", "max", "count"]
     t0 = time.perf_counter()
+    c0 = time.process_time()
     if method == "ours":
+        # The fast path: per-polygon scanline pixels, one gather, one sort; nodata as given.
+        from pipeline.heights.zonal import polygon_zonal_stats
+
+        with rasterio.open(data / "dsm.tif") as src:
+            arr = src.read(1)
+            transform, nd = src.transform, src.nodata
+        z = polygon_zonal_stats(gdf.geometry.values, arr, transform, percentiles=PCTS, nodata=nd)
+        med, p70, p90, mx, cnt = (z.percentiles[50.0], z.percentiles[70.0],
+                                  z.percentiles[90.0], z.maximum, z.count)  # fmt: skip
+    elif method == "ours_labels":
         from pipeline.heights.zonal import rasterize_labels, zonal_stats
 
         with rasterio.open(data / "dsm.tif") as src:
@@ -99,16 +110,31 @@ def _run_one(method: str, data: Path, result: Path) -> None:
             out = rs(gdf.geometry, arr, affine=transform, nodata=nd, stats=stats)
         med, p70, p90, mx, cnt = (np.array([o[k] if o[k] is not None else np.nan for o in out],
                                            dtype=float) for k in stats)  # fmt: skip
-    elif method == "exactextract":
+    elif method.startswith("exactextract"):
         from exactextract import exact_extract
 
         ops = ["median", "quantile(q=0.7)", "quantile(q=0.9)", "max", "count"]
-        df = exact_extract(str(data / "dsm.tif"), gdf, ops, output="pandas")
+        if method == "exactextract":  # as documented: raster path + GeoDataFrame, defaults
+            df = exact_extract(str(data / "dsm.tif"), gdf, ops, output="pandas")
+        elif method == "exactextract_rs":  # its faster strategy for many small features
+            df = exact_extract(
+                str(data / "dsm.tif"), gdf, ops, output="pandas", strategy="raster-sequential"
+            )
+        elif method == "exactextract_np":  # raster already in memory (no GDAL reads)
+            from exactextract.raster import NumPyRasterSource
+
+            with rasterio.open(data / "dsm.tif") as src:
+                arr, b, nd = src.read(1), src.bounds, src.nodata
+            rast = NumPyRasterSource(arr, b.left, b.bottom, b.right, b.top, nodata=nd)
+            df = exact_extract(rast, gdf, ops, output="pandas")
+        else:
+            raise ValueError(method)
         med, p70, p90, mx, cnt = (df[c].to_numpy(dtype=float) for c in df.columns)
     else:
         raise ValueError(method)
     seconds = time.perf_counter() - t0
-    np.savez(result, med=med, p70=p70, p90=p90, mx=mx, cnt=cnt, seconds=seconds)
+    cpu = time.process_time() - c0
+    np.savez(result, med=med, p70=p70, p90=p90, mx=mx, cnt=cnt, seconds=seconds, cpu=cpu)
 
 
 def speed(args: argparse.Namespace) -> None:
@@ -120,19 +146,24 @@ def speed(args: argparse.Namespace) -> None:
     res = {}
     for m in methods:
         out = work / f"{m}.npz"
-        t0 = time.perf_counter()
-        p = subprocess.run([sys.executable, __file__, "_one", m, str(work), str(out)], check=False)
-        wall = time.perf_counter() - t0
+        best = (np.inf, np.inf, np.inf, 0.0)  # seconds, CPU, process wall, peak RSS
+        for _ in range(args.repeat):  # best of N: the machine is shared
+            t0 = time.perf_counter()
+            cmd = [sys.executable, __file__, "_one", m, str(work), str(out)]
+            p = subprocess.run(cmd, check=False)
+            wall = time.perf_counter() - t0
+            if p.returncode != 0:
+                break
+            r = np.load(out)
+            peak = json.loads((work / f"{m}.rss").read_text())["peak_rss_mb"]
+            best = (min(best[0], float(r["seconds"])), min(best[1], float(r["cpu"])),
+                    min(best[2], wall), max(best[3], peak))  # fmt: skip
         if p.returncode != 0:
             print(f"{m}: failed ({p.returncode})")
             continue
-        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-        del ru  # cumulative over children: use the per-child value printed by the child
-        r = np.load(out)
-        res[m] = r
-        peak = json.loads((work / f"{m}.rss").read_text())["peak_rss_mb"]
-        print(f"{m:18s} {float(r['seconds']):8.2f} s (wall incl. startup+read {wall:6.1f} s)"
-              f"  peak RSS {peak:7.0f} MB")  # fmt: skip
+        res[m] = np.load(out)
+        print(f"{m:18s} {best[0]:8.2f} s, CPU {best[1]:7.2f} s (process wall {best[2]:6.1f} s)"
+              f"  peak RSS {best[3]:7.0f} MB  (best of {args.repeat})")  # fmt: skip
     ref = res.get("rasterstats_array") or res.get("rasterstats_path")
     if ref is not None:
         for m, r in res.items():
@@ -219,14 +250,15 @@ def alexandria(args: argparse.Namespace) -> None:
     import geopandas as gpd
     import rasterio
 
-    from pipeline.heights import measure_from_rasters, summarise
+    from pipeline.heights import HeightsParams, measure_from_rasters, summarise
 
     d = Path(args.data) / "alexandria"
     b = gpd.read_file(d / "buildings.geojson")
     with rasterio.open(d / "dsm.tif") as src:
         b = b.to_crs(src.crs)
     b["id"] = [str(i) for i in range(len(b))]
-    table = measure_from_rasters(b, d / "dsm.tif", d / "dtm.tif")
+    extra = {} if args.erosion_m is None else {"roof_erosion_m": args.erosion_m}
+    table = measure_from_rasters(b, d / "dsm.tif", d / "dtm.tif", params=HeightsParams(**extra))
     print(summarise(table))
     ref = b["HEIGHT"].to_numpy(dtype=float)
     _report("height vs HEIGHT", table["height"].to_numpy(), ref,
@@ -236,41 +268,52 @@ def alexandria(args: argparse.Namespace) -> None:
 
 
 def delft(args: argparse.Namespace) -> None:
+    """roof_z_p90 vs 3dfier's measuredHeight: DSM cells vs roof points (two footprint rules)."""
     import geopandas as gpd
-    import rasterio
     from rasterio.windows import Window
 
     from pipeline.grid import WorkingGrid
     from pipeline.heights import HeightsParams, measure_buildings, summarise
+    from pipeline.heights.points import roof_point_stats
     from pipeline.pointcloud import PointCloudParams, rasterise_window, scan_point_clouds
+    from pipeline.pointcloud.query import iter_points_in_bbox
 
     d = Path(args.data) / "delft"
     survey = scan_point_clouds(sorted(d.glob("*.laz")), crs_override="EPSG:7415")
     fp = gpd.read_file(d / "bgt_pand.sqlite")
     fp = fp.set_crs(28992, allow_override=True)
-    gsd = args.gsd
-    grid = WorkingGrid.from_bounds(survey.crs, survey.bounds[:4] if hasattr(survey, "bounds")
-                                   else tuple(fp.total_bounds), gsd)  # fmt: skip
-    win = Window(0, 0, grid.width, grid.height)
-    r = rasterise_window(survey, grid, win, params=PointCloudParams())
-    id_col = "gml_id"  # the CityJSON objects are keyed by the BGT gml_id
-    fp["id"] = fp[id_col].astype(str)
-    params = HeightsParams(roof_erosion_m=args.erosion_m)
-    table = measure_buildings(fp, r.dsm, r.dtm, grid.transform, params=params,
-                              ground_interpolated=r.dtm_interpolated, nodata=None)  # fmt: skip
-    print(summarise(table))
+    fp["id"] = fp["gml_id"].astype(str)  # the CityJSON objects are keyed by the BGT gml_id
+    grid = WorkingGrid.from_bounds(survey.crs, survey.bounds, args.gsd)
+    r = rasterise_window(survey, grid, Window(0, 0, grid.width, grid.height),
+                         params=PointCloudParams(resolution_m=args.gsd))  # fmt: skip
     city = json.loads((d / "reference_lod1.city.json").read_text())
-    ref = {}
-    for key, obj in city["CityObjects"].items():
-        h = obj.get("attributes", {}).get("measuredHeight")
-        if h is not None:
-            ref[key] = float(h)
-    keys = list(ref)
-    print(f"reference: {len(ref)} objects, e.g. {keys[:3]}; ids e.g. {fp['id'][:3].tolist()}")
-    matched = table["id"].map(ref)
-    _report("roof_z_p90 vs measuredHeight", table["roof_z_p90"].to_numpy(), matched.to_numpy(float))
-    with rasterio.Env():
-        pass
+    ref = {k: o.get("attributes", {}).get("measuredHeight") for k, o in city["CityObjects"].items()}
+    truth = fp["id"].map(ref).to_numpy(float)
+    print(f"{len(fp)} BGT footprints, {np.isfinite(truth).sum()} with measuredHeight")
+    naive = None
+    for name, radius in (("dsm", None), ("points", 0.0), ("points", 3.0)):
+        extra = {} if args.erosion_m is None else {"roof_erosion_m": args.erosion_m}
+        params = HeightsParams(roof_point_vertex_radius_m=radius or 0.0, **extra)
+        pts = None
+        t0 = time.perf_counter()
+        if radius is not None:
+            qs = sorted({50.0, 70.0, 90.0, params.height_percentile})
+            chunks = iter_points_in_bbox(survey, tuple(fp.total_bounds + [-5, -5, 5, 5]))
+            pts = roof_point_stats(fp.geometry.values, chunks, classes=params.roof_point_classes,
+                                   vertex_radius_m=radius, percentiles=qs)  # fmt: skip
+        table = measure_buildings(fp, r.dsm, r.dtm, grid.transform, params=params,
+                                  ground_interpolated=r.dtm_interpolated, nodata=None,
+                                  roof_points=pts)  # fmt: skip
+        label = name if radius is None else f"points (class 6, vertex radius {radius:g} m)"
+        flags = summarise(table)["flags"]
+        print(f"--- roof from {label}: {time.perf_counter() - t0:.1f} s; flags {flags}")
+        if naive is None:
+            # Naive: mean DSM over the footprint's cells (no erosion, no percentile).
+            from pipeline.heights.zonal import polygon_zonal_stats
+
+            naive = polygon_zonal_stats(fp.geometry.values, r.dsm, grid.transform).mean
+            _report("naive mean DSM vs measuredHeight", naive, truth)
+        _report(f"roof_z_p90 vs measuredHeight [{label}]", table["roof_z_p90"].to_numpy(), truth)
 
 
 def main() -> None:
@@ -284,8 +327,11 @@ def main() -> None:
     s.add_argument("--size", type=int, default=4000)
     s.add_argument("--gsd", type=float, default=0.1)
     s.add_argument("--work")
+    s.add_argument("--repeat", type=int, default=1, help="runs per method; best is reported")
     s.add_argument(
-        "--methods", default="ours,ours_full,rasterstats_array,rasterstats_path,exactextract"
+        "--methods",
+        default="ours,ours_labels,ours_full,rasterstats_array,rasterstats_path,exactextract,"
+        "exactextract_rs,exactextract_np",
     )
     s = sub.add_parser("sample")
     s.add_argument("--seed", type=int, default=101)
@@ -297,7 +343,7 @@ def main() -> None:
         s = sub.add_parser(name)
         s.add_argument("data", nargs="?", default=str(ROOT.parent / "shared" / "data"))
         s.add_argument("--gsd", type=float, default=0.5)
-        s.add_argument("--erosion-m", type=float, default=None)
+        s.add_argument("--erosion-m", type=float, default=None, help="default: HeightsParams'")
     a = ap.parse_args()
     {"speed": speed, "sample": sample, "alexandria": alexandria, "delft": delft}[a.cmd](a)
 

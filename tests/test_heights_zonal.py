@@ -72,3 +72,60 @@ def test_erosion_per_label_along_shared_wall() -> None:
     e = erode_labels(labels, 1)
     assert np.all(e[3:7, 2:5] == 1) and np.all(e[3:7, 7:10] == 2)
     assert not np.any(e[:, 5:7])
+
+
+def _random_polygons(rng: np.random.Generator, n: int) -> list[shapely.Geometry]:
+    out = []
+    for k in range(n):
+        c = rng.uniform(105, 195, 2)
+        r = rng.uniform(1, 15)
+        m = int(rng.integers(3, 12))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, m))
+        rad = r * rng.uniform(0.3, 1, m)
+        p = shapely.make_valid(shapely.Polygon(np.c_[c[0] + rad * np.cos(ang),
+                                                     c[1] + rad * np.sin(ang)]))  # fmt: skip
+        if k % 3 == 0:
+            p = p.difference(shapely.Point(c).buffer(r * 0.2))  # a hole
+        if k % 5 == 0:
+            p = shapely.union(p, shapely.box(c[0] + 20, c[1], c[0] + 25, c[1] + 4))  # 2 parts
+        if k % 7 == 0:  # edges on pixel edges
+            p = shapely.box(*np.round(np.r_[c - r, c + r] * 2) / 2)
+        if k % 11 == 0:  # edges through pixel centres (GDAL's tie rules)
+            p = shapely.box(*(np.round(np.r_[c - r, c + r] * 2) / 2 + 0.25))
+        out.append(p)
+    return out
+
+
+def test_polygon_pixels_equal_gdal_pixel_centre_rule() -> None:
+    from pipeline.heights.zonal import polygon_pixels
+
+    t = Affine(0.5, 0, 100.0, 0, -0.5, 300.0)
+    polys = _random_polygons(np.random.default_rng(0), 120)
+    for p in polys:
+        labels = rasterize_labels([p], t, (400, 400))
+        zone, flat = polygon_pixels([p], t, (400, 400))
+        mine = np.zeros(400 * 400, bool)
+        mine[flat] = True
+        assert np.array_equal(mine, labels.ravel() > 0), p.wkt[:60]
+        assert np.all(zone == 0) and np.unique(flat).size == flat.size
+
+
+def test_polygon_zonal_stats_each_polygon_gets_its_pixels() -> None:
+    from pipeline.heights.zonal import polygon_zonal_stats
+
+    t = Affine(0.5, 0, 100.0, 0, -0.5, 300.0)
+    rng = np.random.default_rng(1)
+    polys = _random_polygons(rng, 40) + [None, shapely.box(0, 0, 1, 1)]  # missing, outside
+    values = rng.normal(30, 5, (400, 400)).astype(np.float32)
+    values[rng.random(values.shape) < 0.05] = -9999.0
+    values[rng.random(values.shape) < 0.02] = np.nan
+    z = polygon_zonal_stats(polys, values, t, percentiles=(50.0, 90.0), nodata=-9999.0)
+    clean = np.where(values == -9999.0, np.float32(np.nan), values)
+    for k, p in enumerate(polys):  # overlapping polygons: each measured on its own
+        ref = zonal_stats(rasterize_labels([p], t, values.shape), clean, 1, percentiles=(50, 90))
+        assert z.count[k] == ref.count[0] and z.total[k] == ref.total[0]
+        for q in (50.0, 90.0):
+            assert np.array_equal(z.percentiles[q][k], ref.percentiles[q][0], equal_nan=True)
+        assert np.array_equal(z.maximum[k], ref.maximum[0], equal_nan=True)
+        assert z.mean[k] == pytest.approx(ref.mean[0], rel=1e-9, nan_ok=True)
+    assert z.count[-1] == 0 and z.count[-2] == 0

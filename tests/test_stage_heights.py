@@ -7,6 +7,7 @@ from pathlib import Path
 import geopandas as gpd
 import numpy as np
 import pytest
+import shapely
 from stage_doubles import TruthFootprints
 
 from pipeline.io.vector import read_layer
@@ -119,3 +120,69 @@ def test_full_chain_to_twin_tiles(sample, tmp_path: Path) -> None:
     third = run_workflow(sample.workflow, RunOptions(out=tmp_path / "x", workers=2), stages=stages)
     assert {s.name: s.tasks_executed for s in third.manifest.stages}["export"] == 1
     assert glb.is_file()
+
+
+def _lidar_workflow(root: Path, heights: dict | None = None) -> tuple[Path, Path]:
+    """One LAZ tile (60 m) with two flat box buildings, and their footprints as truth."""
+    import yaml
+
+    from pipeline.pointcloud.synthetic import ground_z, synthetic_points, write_las
+
+    root.mkdir(parents=True, exist_ok=True)
+    boxes = ((8.0, 10.0, 22.0, 24.0, 6.0), (34.0, 30.0, 50.0, 42.0, 9.0))
+    pts = synthetic_points(origin=(1000.0, 2000.0), seed=3, buildings=boxes)
+    write_las(root / "tile.laz", pts, crs="EPSG:2154")
+    roof = [float(ground_z(np.array(1000 + b[0]), np.array(2000 + b[1])) + b[4]) for b in boxes]
+    truth = gpd.GeoDataFrame(
+        {"id": ["0", "1"], "roof_z": roof},
+        geometry=[shapely.box(1000 + b[0], 2000 + b[1], 1000 + b[2], 2000 + b[3]) for b in boxes],
+        crs="EPSG:2154",
+    )
+    truth.to_file(root / "truth.geojson")
+    wf = {
+        "inputs": {"point_clouds": ["tile.laz"]},
+        "grid": {"resolution_m": 0.5},
+        "tiling": {"tile_size_m": 30.0, "overlap_m": 4.0},
+        "stages": {"ingest": {"point_cloud": {"ground_filter_max_window_m": 16.0}}},
+        "output": "out",
+    }
+    if heights:
+        wf["stages"]["heights"] = heights
+    (root / "workflow.yaml").write_text(yaml.safe_dump(wf))
+    return root / "workflow.yaml", root / "truth.geojson"
+
+
+def _codes(flags: object) -> list[str]:
+    import json
+
+    items = json.loads(flags) if isinstance(flags, str) else flags
+    return [f["code"] for f in items]
+
+
+@pytest.mark.slow
+def test_point_cloud_survey_takes_roof_percentiles_from_points(tmp_path: Path) -> None:
+    wf, truth_path = _lidar_workflow(tmp_path / "a")
+    stages = [IngestStage(), TileStage(), TruthFootprints(truth_path), HeightsStage()]
+    res = run_workflow(wf, RunOptions(out=tmp_path / "oa", workers=1), stages=stages)
+    out = read_layer(res.out_dir / res.manifest.artifacts["buildings"], "buildings")
+    truth = gpd.read_file(truth_path)
+    assert out["id"].tolist() == ["t0", "t1"]
+    # Roof points are exact (LAS steps of 1 cm): p90 of the points is the roof.
+    assert np.allclose(out["roof_z_p90"], truth["roof_z"], atol=0.011)
+    assert not any("roof_from_dsm" in _codes(fl) for fl in out["flags"])
+    # The points path really ran: asking for more points than there are falls back, flagged.
+    wf2, _ = _lidar_workflow(tmp_path / "b", heights={"min_roof_points": 10**7})
+    res2 = run_workflow(wf2, RunOptions(out=tmp_path / "ob", workers=1), stages=stages)
+    out2 = read_layer(res2.out_dir / res2.manifest.artifacts["buildings"], "buildings")
+    assert all("roof_from_dsm" in _codes(fl) for fl in out2["flags"])
+
+
+def test_roof_source_points_needs_a_point_cloud() -> None:
+    from pipeline.errors import UserInputError
+    from pipeline.heights import HeightsParams
+    from pipeline.stages.heights import use_roof_points
+
+    assert use_roof_points(HeightsParams(), None) is False
+    assert use_roof_points(HeightsParams(roof_source="dsm"), None) is False
+    with pytest.raises(UserInputError, match="roof_source"):
+        use_roof_points(HeightsParams(roof_source="points"), None)

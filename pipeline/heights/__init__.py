@@ -14,13 +14,22 @@ from pipeline.heights.core import COLUMNS, measure_buildings
 from pipeline.heights.io import measure_from_rasters
 from pipeline.heights.models import BuildingHeights, Flag, RoofPart, RoofPlane
 from pipeline.heights.params import HeightsParams
+from pipeline.heights.points import RoofPointAccumulator, roof_point_stats
 from pipeline.heights.quality import (
     FLAG_CODES,
     UnmeasurableBuildingsError,
     check_unmeasurable,
     summarise,
 )
-from pipeline.heights.zonal import ZonalStats, group_pixels, rasterize_labels, zonal_stats
+from pipeline.heights.zonal import (
+    ZonalStats,
+    group_pixels,
+    polygon_pixels,
+    polygon_zonal_stats,
+    rasterize_labels,
+    zonal_stats,
+    zone_stats,
+)
 
 __all__ = [
     "COLUMNS",
@@ -29,6 +38,7 @@ __all__ = [
     "Flag",
     "HeightsParams",
     "RoofPart",
+    "RoofPointAccumulator",
     "RoofPlane",
     "UnmeasurableBuildingsError",
     "ZonalStats",
@@ -36,7 +46,11 @@ __all__ = [
     "group_pixels",
     "measure_buildings",
     "measure_from_rasters",
+    "polygon_pixels",
+    "polygon_zonal_stats",
     "rasterize_labels",
+    "roof_point_stats",
     "summarise",
     "zonal_stats",
+    "zone_stats",
 ]

@@ -21,7 +21,7 @@ from pipeline.heights.params import HeightsParams
 from pipeline.heights.parts import roof_parts
 from pipeline.heights.quality import flag, height_uncertainty_m
 from pipeline.heights.roof import classify_roof, fit_planes
-from pipeline.heights.zonal import group_pixels, rasterize_labels, zonal_stats
+from pipeline.heights.zonal import ZonalStats, group_pixels, rasterize_labels, zonal_stats
 
 #: Output columns, in order (see ``BuildingHeights`` in ``models.py``).
 COLUMNS = (
@@ -74,6 +74,7 @@ def measure_buildings(
     ground_interpolated: np.ndarray | None = None,
     other_footprints: object | None = None,
     nodata: float | None = ELEVATION_NODATA,
+    roof_points: ZonalStats | None = None,
 ) -> pd.DataFrame:
     """Heights, ground, roof shape and quality of every footprint over one raster window.
 
@@ -98,6 +99,12 @@ def measure_buildings(
         the tile's buildings that belong to another tile).
     nodata:
         Nodata value of ``dsm``/``dtm`` (NaN is always nodata).
+    roof_points:
+        Per-footprint statistics of the cloud's roof points (same order as ``footprints``,
+        :func:`pipeline.heights.points.roof_point_stats`, with the percentiles 50, 70, 90 and
+        ``height_percentile``). Where a footprint has ``min_roof_points`` of them, the
+        ``roof_z_*`` columns and ``height`` come from the points; else from the DSM, with
+        flag ``roof_from_dsm``. Planes and roof type always use the DSM.
 
     Returns
     -------
@@ -129,10 +136,14 @@ def measure_buildings(
     if other_footprints is not None:
         other, _ = _geometries(other_footprints, ["x"] * _len(other_footprints))
         exclude = rasterize_labels(other, transform, shape) > 0
-    erosion_px = 1 if params.roof_erosion_m is None else int(round(params.roof_erosion_m / gsd))
+    erosion_px = params.roof_erosion_px(gsd)
     eroded = erode_labels(labels, erosion_px)
+    # Planes always skip the outermost pixel ring (walls and blur confuse RANSAC), even where
+    # the percentiles keep it (coarse grids).
+    plane_px = max(1, erosion_px)
+    eroded_planes = eroded if plane_px == erosion_px else erode_labels(labels, plane_px)
     band_px = max(1, int(round(0.5 / gsd)))
-    core = erode_labels(labels, erosion_px + band_px)
+    core = erode_labels(labels, plane_px + band_px)
     rings = ring_labels(
         labels, gsd_m=gsd, inner_m=params.ground_ring_inner_m, outer_m=params.ground_ring_outer_m,
         exclude=exclude,
@@ -145,6 +156,13 @@ def measure_buildings(
     roof_f = zonal_stats(labels, dsm, n, percentiles=qs)
     small = roof_e.count < params.min_roof_pixels
     roof = _choose(small, roof_f, roof_e)
+    from_points = np.zeros(n, bool)
+    if roof_points is not None:
+        from_points = roof_points.count >= params.min_roof_points
+        picked = _choose(from_points, roof_points, roof)
+        # Counts stay the DSM's (coverage, uncertainty); the elevations come from the points.
+        roof = ZonalStats(roof.count, roof.total, picked.minimum, picked.maximum, picked.mean,
+                          picked.percentiles)  # fmt: skip
     ring = zonal_stats(rings, dtm, n, percentiles=(params.ground_percentile, 50.0))
     under = zonal_stats(labels, dtm, n, percentiles=(params.ground_percentile, 50.0))
     with np.errstate(invalid="ignore"):
@@ -183,7 +201,7 @@ def measure_buildings(
     height = roof.percentiles[hp] - ground_z
     order, start, count = group_pixels(labels, n, valid=np.isfinite(dsm))
     flat_dsm = dsm.ravel()
-    eroded_flat = eroded.ravel() > 0
+    eroded_flat = eroded_planes.ravel() > 0
     core_flat = core.ravel() > 0
     cols_all = order % shape[1]
     rows_all = order // shape[1]
@@ -211,6 +229,8 @@ def measure_buildings(
             fl.append(flag("truncated_by_nodata", f"valid_fraction {vf:.2f}"))
         if small[i]:
             fl.append(flag("small_footprint"))
+        if roof_points is not None and not from_points[i]:
+            fl.append(flag("roof_from_dsm", f"{roof_points.count[i]} roof points"))
         if not use_ring[i]:
             if not np.isfinite(ground_z[i]):
                 fl.append(flag("no_ground"))
@@ -233,7 +253,9 @@ def measure_buildings(
         # Roof planes on the eroded roof (all cells for tiny footprints).
         sl = slice(start[i], start[i] + count[i])
         idx = order[sl]
-        sel = np.ones(len(idx), bool) if small[i] else eroded_flat[idx]
+        sel = eroded_flat[idx]
+        if small[i] or sel.sum() < params.min_roof_pixels:
+            sel = np.ones(len(idx), bool)
         rr, cc = rows_all[sl][sel], cols_all[sl][sel]
         z = flat_dsm[idx[sel]].astype(np.float64)
         outline_z = flat_dsm[idx[sel & ~core_flat[idx]]].astype(np.float64)

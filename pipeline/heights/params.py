@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
@@ -26,7 +27,11 @@ class HeightsParams(BaseModel):
     )
     # --- roof ---
     roof_erosion_m: float | None = Field(
-        None, ge=0.0, description="Footprint erosion before roof statistics; None = one pixel."
+        0.15,
+        ge=0.0,
+        description="Width of the DSM's edge blur, metres: roof percentiles drop the footprint "
+        "cells this close to the outline, in whole pixels rounded down (1 px at 0.1 m, none at "
+        ">= 0.2 m); None = one pixel at any resolution (biased on coarse grids).",
     )
     height_percentile: float = Field(
         70.0, ge=0.0, le=100.0, description="Roof percentile for the LoD1.2 `height`."
@@ -45,8 +50,30 @@ class HeightsParams(BaseModel):
     max_ground_offset_m: float = Field(
         1.0, gt=0.0, description="|p10 of DSM-DTM| in the ring above this -> flag ground_offset."
     )
+    # --- roof from points (point-cloud surveys) ---
+    roof_source: Literal["auto", "dsm", "points"] = Field(
+        "auto",
+        description="Roof percentiles from the DSM cells or from the cloud's roof points "
+        "(auto: points when the survey is a point cloud with points of roof_point_classes).",
+    )
+    roof_point_classes: tuple[int, ...] = Field(
+        (6,), description="ASPRS classes of roof points (6 = building; empty = all)."
+    )
+    roof_point_vertex_radius_m: float = Field(
+        0.0,
+        ge=0.0,
+        description="Also count roof points within this distance of a footprint vertex "
+        "(3dfier's building_radius_vertex_elevation, 3 m there); 0 = inside only.",
+    )
+    min_roof_points: int = Field(
+        10, ge=1, description="Fewer roof points -> DSM roof statistics (flag roof_from_dsm)."
+    )
     # --- roof planes ---
-    plane_backend: Literal["auto", "open3d", "numpy"] = "auto"
+    plane_backend: Literal["auto", "open3d", "numpy"] = Field(
+        "auto",
+        description="RANSAC implementation; auto = numpy (reproducible). open3d's sampling "
+        "is not reproducible across runs or thread counts.",
+    )
     plane_distance_m: float = Field(0.15, gt=0.0, description="RANSAC inlier distance.")
     max_planes: int = Field(6, ge=1, le=20)
     max_plane_points: int = Field(4000, ge=50, description="Roof points sampled per building.")
@@ -84,6 +111,17 @@ class HeightsParams(BaseModel):
         if self.ground_ring_outer_m <= self.ground_ring_inner_m:
             raise ValueError("ground_ring_outer_m must be larger than ground_ring_inner_m")
         return self
+
+    def roof_erosion_px(self, gsd_m: float) -> int:
+        """Pixels the roof percentiles erode the footprint by (see ``roof_erosion_m``).
+
+        Whole pixels that fit in the blur width: eroding a pixel wider than the blur removes
+        real roof (the eaves) and biases pitched-roof percentiles upwards (measured on the
+        sample at 2 m: median height error 0.32 m with 1 px, 0.14 m with none).
+        """
+        if self.roof_erosion_m is None:
+            return 1
+        return int(np.floor(self.roof_erosion_m / gsd_m + 1e-9))
 
     def required_overlap_m(self, gsd_m: float) -> float:
         """Margin (metres) a tile's padded window needs beyond the buildings it measures.

@@ -18,6 +18,7 @@ FLAG_CODES: dict[str, str] = {
     "outside_raster": "footprint has no pixel inside the DSM/DTM window (null)",
     "low_coverage": "too few DSM cells with data inside the footprint (null)",
     "truncated_by_nodata": "part of the footprint has no DSM data (outside the raster or holes)",
+    "roof_from_dsm": "too few roof points in the footprint: roof statistics from the DSM",
     "small_footprint": "footprint too small to erode; roof statistics use all its pixels",
     "ground_from_footprint": "no terrain around the building; ground from the DTM under it",
     "no_ground": "no DTM data around or under the building (null)",
@@ -35,6 +36,12 @@ def flag(code: str, detail: str = "") -> dict[str, str]:
     return {"code": code, "reason": f"{reason}: {detail}" if detail else reason}
 
 
+#: Weight of the roof's p90 - p50 spread in the roof term (calibrated, see the docstring).
+SPREAD_FACTOR = 0.10
+#: Weight of the terrain range around the building in the ground term (calibrated).
+TERRAIN_FACTOR = 0.10
+
+
 def height_uncertainty_m(
     *,
     height_spread: np.ndarray,
@@ -49,25 +56,31 @@ def height_uncertainty_m(
 ) -> np.ndarray:
     """1-sigma uncertainty (metres) of ``height``: roof and ground terms in quadrature.
 
-    Roof: DSM noise plus a quarter of the p90-p50 spread (the choice of percentile matters on
+    Roof: DSM noise plus a tenth of the p90-p50 spread (the choice of percentile matters on
     pitched or cluttered roofs), inflated by missing coverage. Ground: the ring's robust scatter
-    over the square root of its cells, measured/interpolated DTM noise, and a quarter of the
+    over the square root of its cells, measured/interpolated DTM noise, and a tenth of the
     terrain range around the building (one ground level on a slope) plus the missing
     fraction times that range (truncated buildings); ground read under the footprint counts
     as fully interpolated.
+
+    Definition: a 1-sigma value, i.e. about 68 % of buildings should have
+    ``|height - truth| <= height_uncertainty_m``. The two weights (:data:`SPREAD_FACTOR`,
+    :data:`TERRAIN_FACTOR`, one value 0.10) were calibrated on sample seeds 101 + 202 (76
+    buildings: 74 % within 1 sigma, 95 % within 2 sigma) and checked on unseen seeds 303 + 404
+    (66 buildings: 65 % / 91 %); the previous 0.25 covered 96 % within 1 sigma (too cautious).
     """
     spread = np.nan_to_num(height_spread, nan=0.0)
     n_roof = np.maximum(roof_count, 1)
-    roof = np.hypot(params.dsm_noise_m * (1 + 1 / np.sqrt(n_roof)), 0.25 * spread)
+    roof = np.hypot(params.dsm_noise_m * (1 + 1 / np.sqrt(n_roof)), SPREAD_FACTOR * spread)
     roof = roof / np.sqrt(np.clip(np.nan_to_num(valid_fraction, nan=0.0), 0.05, 1.0))
     f_int = np.where(from_footprint, 1.0, np.nan_to_num(interpolated_fraction, nan=0.0))
     dtm = np.hypot((1 - f_int) * params.dtm_noise_m, f_int * params.dtm_interpolated_noise_m)
     scatter = 1.4826 * np.nan_to_num(ground_mad_m, nan=0.0) / np.sqrt(np.maximum(ground_count, 1))
     g_range = np.nan_to_num(ground_range_m, nan=0.0)
-    # One level on a slope: a quarter of the range; the unseen part of a truncated building
+    # One level on a slope: a tenth of the range; the unseen part of a truncated building
     # may sit anywhere in the range.
     unseen = 1.0 - np.clip(np.nan_to_num(valid_fraction, nan=0.0), 0.0, 1.0)
-    slope = np.hypot(0.25 * g_range, unseen * g_range)
+    slope = np.hypot(TERRAIN_FACTOR * g_range, unseen * g_range)
     ground = np.sqrt(dtm**2 + scatter**2 + slope**2)
     return np.hypot(roof, ground)
 

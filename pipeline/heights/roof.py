@@ -1,8 +1,11 @@
 """Roof planes (RANSAC) and roof type, per building, from its DSM roof points.
 
 Planes are found one after another (largest first): RANSAC on the remaining points, then a
-least-squares refit on the inliers. Backends: open3d's ``segment_plane`` (if installed) or an
-equivalent vectorised numpy RANSAC; both seeded, so results are reproducible.
+least-squares refit on the inliers. Backends: a vectorised numpy RANSAC (default; seeded from
+the building id, so results are identical across runs, processes, thread counts and tilings)
+or open3d's ``segment_plane`` (opt-in). open3d 0.20's sampling is NOT reproducible:
+``o3d.utility.random.seed`` does not fix it, and planes differed between runs and between
+``OMP_NUM_THREADS`` settings on the same points (measured), so ``auto`` means numpy.
 
 Classification (``classify_roof``), with ``flat`` = slope below ``flat_slope_deg``:
 
@@ -108,6 +111,13 @@ def _ransac_open3d(
     return np.asarray(model, dtype=np.float64)
 
 
+def resolve_backend(backend: str) -> str:
+    """``auto`` -> ``numpy`` (reproducible); ``open3d`` needs the package."""
+    if backend == "open3d" and not HAVE_OPEN3D:
+        raise ImportError("plane_backend 'open3d' needs the open3d package (pip install open3d)")
+    return "numpy" if backend == "auto" else backend
+
+
 def fit_planes(
     pts: np.ndarray, *, pixel_area_m2: float, params: HeightsParams, seed: int
 ) -> list[Plane]:
@@ -115,9 +125,7 @@ def fit_planes(
 
     ``pixel_area_m2`` is the ground area one point stands for (after subsampling).
     """
-    backend = params.plane_backend
-    if backend == "auto":
-        backend = "open3d" if HAVE_OPEN3D else "numpy"
+    backend = resolve_backend(params.plane_backend)
     rng = np.random.default_rng(seed)
     n_all = len(pts)
     remaining = np.arange(n_all)

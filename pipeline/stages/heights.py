@@ -3,7 +3,10 @@
 Per tile (one dask task each) the buildings whose representative point lies in the tile's core
 are measured over a window of the DSM/DTM reaching :meth:`HeightsParams.required_overlap_m`
 beyond them (so results do not depend on the tiling); every other building in that window is
-passed as a neighbour whose pixels never count as ground. A last task joins the per-tile tables
+passed as a neighbour whose pixels never count as ground. When the survey is a point cloud
+(``roof_source: auto`` and the cloud has roof-class points, or ``points``) the roof
+percentiles come from the roof points inside each footprint, streamed from the LAS/LAZ files
+near the tile (:mod:`pipeline.heights.points`). A last task joins the per-tile tables
 to the ``buildings`` layer (role ``buildings``) and checks the unmeasurable fraction.
 Heights are metres; elevations (``*_z*``) are absolute in the survey's vertical datum.
 """
@@ -23,10 +26,15 @@ from rasterio.windows import from_bounds
 
 from pipeline.config import Workflow
 from pipeline.constants import WORK_DIR
+from pipeline.errors import UserInputError
 from pipeline.grid import WorkingGrid, make_tiles
 from pipeline.heights import HeightsParams, check_unmeasurable, measure_buildings, summarise
+from pipeline.heights.points import roof_point_stats
+from pipeline.heights.zonal import ZonalStats
 from pipeline.io.atomic import write_bytes_atomic
 from pipeline.io.vector import read_layer, write_gpkg
+from pipeline.pointcloud import PointCloudSurvey
+from pipeline.pointcloud.query import iter_points_in_bbox
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 from pipeline.types import BBox
@@ -47,6 +55,42 @@ def _read(path: str | None, window: rasterio.windows.Window) -> np.ndarray | Non
         return src.read(1, window=window)
 
 
+def use_roof_points(hp: HeightsParams, survey: PointCloudSurvey | None) -> bool:
+    """Whether roof percentiles come from the cloud's points (see ``roof_source``).
+
+    Raises
+    ------
+    UserInputError
+        ``roof_source: points`` without a point-cloud survey.
+    """
+    if hp.roof_source == "dsm":
+        return False
+    if survey is None:
+        if hp.roof_source == "points":
+            raise UserInputError(
+                "stages.heights.roof_source is 'points' but the survey has no point cloud; "
+                "use 'auto' or 'dsm', or give `point_clouds` (LAS/LAZ)",
+                field="stages.heights.roof_source",
+            )
+        return False
+    classes = hp.roof_point_classes
+    return hp.roof_source == "points" or not classes or survey.has_class(classes)
+
+
+def _roof_points(own: Any, survey: PointCloudSurvey, hp: HeightsParams, crs: str) -> ZonalStats:
+    """Roof-point statistics of the tile's own buildings, streaming only files near them."""
+    pad = hp.roof_point_vertex_radius_m + 1.0
+    x0, y0, x1, y1 = own.total_bounds
+    chunks = iter_points_in_bbox(survey, (x0 - pad, y0 - pad, x1 + pad, y1 + pad), crs=crs)
+    return roof_point_stats(
+        own.geometry.values,
+        chunks,
+        classes=hp.roof_point_classes,
+        vertex_radius_m=hp.roof_point_vertex_radius_m,
+        percentiles=sorted({50.0, 70.0, 90.0, float(hp.height_percentile)}),
+    )
+
+
 def heights_tile(
     *,
     buildings: str,
@@ -55,8 +99,13 @@ def heights_tile(
     rasters: Mapping[str, str | None],
     params: Mapping[str, Any],
     out_path: str,
+    point_cloud: PointCloudSurvey | None = None,
 ) -> dict[str, Any]:
-    """Task: measure the buildings of one tile; writes their rows as JSON."""
+    """Task: measure the buildings of one tile; writes their rows as JSON.
+
+    With ``point_cloud`` (a survey whose roof percentiles come from points, see
+    :func:`use_roof_points`) the roof statistics are taken over the cloud's roof points.
+    """
     wg = WorkingGrid.from_dict(dict(grid))
     hp = HeightsParams.model_validate(dict(params))
     margin = hp.required_overlap_m(wg.resolution_m)
@@ -74,14 +123,17 @@ def heights_tile(
         around = read_layer(buildings, BUILDINGS_LAYER, bbox=box)
         others = around[~around["id"].isin(own["id"])]
         interp = _read(rasters.get("dtm_interpolated"), window)
+        own = own.reset_index(drop=True)
+        pts = None if point_cloud is None else _roof_points(own, point_cloud, hp, wg.crs)
         table = measure_buildings(
-            own.reset_index(drop=True),
+            own,
             _read(rasters["dsm"], window),
             _read(rasters["dtm"], window),
             rasterio.windows.transform(window, wg.transform),
             params=hp,
             ground_interpolated=None if interp is None else interp == 1,
             other_footprints=others.geometry.values if len(others) else None,
+            roof_points=pts,
         )
         rows = json.loads(table.to_json(orient="records"))
     text = json.dumps(rows, sort_keys=True, separators=(",", ":"))
@@ -134,7 +186,11 @@ class HeightsStage:
             role: str(ctx.path(role)) if role in ctx.artifacts else None
             for role in ("dsm", "dtm", "dtm_interpolated")
         }
+        hp = ctx.workflow.stages.heights
+        survey = ctx.survey.point_cloud if use_roof_points(hp, ctx.survey.point_cloud) else None
         inputs = (buildings, *(Path(p) for p in rasters.values() if p))
+        if survey is not None:
+            inputs = (*inputs, *(Path(f.path) for f in survey.files))
         tiles = make_tiles(grid, tile_size_m=tiling.tile_size_m, overlap_m=0.0)
         rel = {t.id: f"{WORK_DIR}/heights/{t.id}.json" for t in tiles}
         yield [
@@ -148,10 +204,15 @@ class HeightsStage:
                     "rasters": rasters,
                     "params": params,
                     "out_path": str(ctx.out_dir / rel[t.id]),
+                    "point_cloud": survey,
                 },
                 outputs=(rel[t.id],),
                 inputs=inputs,
-                params={"core": t.core_bounds(grid), "grid": grid.to_dict()},
+                params={
+                    "core": t.core_bounds(grid),
+                    "grid": grid.to_dict(),
+                    "roof_points": survey is not None,
+                },
             )
             for t in tiles
         ]
