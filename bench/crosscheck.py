@@ -7,10 +7,18 @@ Modes:
 - ``accuracy``: samples from ``pipeline.sample.generate_sample`` for the given seeds, with the
   TRUTH footprints (and truth heights) as detections, scored against
   ``truth/discrepancies.json`` (precision/recall per kind, drift error).
-- ``realdata``: records-vs-records checks on Alexandria and Delft (no detections exist yet).
+- ``pipeline``: samples (0.1 m) for unseen seeds with the records shift, the REAL pipeline
+  (``twin run``: ingest, tile, segment, heights, crosscheck) on each, scored against
+  ``truth/discrepancies.json`` with the pipeline's own detections; every error is attributed
+  to the segmentation, the heights or the cross-check (``pipeline.crosscheck.diagnose``).
+  Seeds run one after the other; ``--reuse`` keeps the detections (``stages/heights``) of an
+  earlier run and reruns only the crosscheck stage's task (for iterating on the cross-check).
+- ``realdata``: records vs crude nDSM blobs on Alexandria (the pipeline's own detections:
+  run ``twin run workflows/alexandria.yaml``).
 
 Usage: ``python bench/crosscheck.py speed [--n 100000]``,
 ``python bench/crosscheck.py accuracy [--seeds 101-110] [--shift 1.2,-0.7]``,
+``python bench/crosscheck.py pipeline --seeds 301-305 --shift 1.2,-0.7 [--work /tmp/xc]``,
 ``python bench/crosscheck.py realdata [--data ../shared/data]``.
 """
 
@@ -138,8 +146,24 @@ def noisy(dets: gpd.GeoDataFrame, seed: int) -> gpd.GeoDataFrame:
     return out
 
 
+def _write_ndsm(dsm: Path, dtm: Path, out: Path) -> Path:
+    """nDSM = DSM - DTM (m, float32, nodata NaN) beside the sample, for part heights."""
+    import rasterio
+
+    with rasterio.open(dsm) as a, rasterio.open(dtm) as b:
+        nd = a.read(1, masked=True).astype("float32") - b.read(1, masked=True)
+        profile = {**a.profile, "dtype": "float32", "nodata": float("nan")}
+    with rasterio.open(out, "w", **profile) as dst:
+        dst.write(nd.filled(np.nan), 1)
+    return out
+
+
 def accuracy(
-    seeds: list[int], shift: tuple[float, float], extent_m: float, noise: bool = False
+    seeds: list[int],
+    shift: tuple[float, float],
+    extent_m: float,
+    noise: bool = False,
+    use_ndsm: bool = False,
 ) -> dict:
     from pipeline.crosscheck.evaluate import score
     from pipeline.sample import generate_sample
@@ -159,7 +183,8 @@ def accuracy(
             if noise:
                 dets = noisy(dets, seed)
             cov = coverage_from_raster(paths.dsm, crs)
-            res = crosscheck(dets, records, coverage=cov, params=CrosscheckParams())
+            ndsm = _write_ndsm(paths.dsm, paths.dtm, Path(tmp) / "ndsm.tif") if use_ndsm else None
+            res = crosscheck(dets, records, coverage=cov, params=CrosscheckParams(), ndsm=ndsm)
             s = score(res, paths.truth_discrepancies)
         drift_errors.append(s.get("drift_error_m", float("nan")))
         for kind, v in s["kinds"].items():
@@ -179,6 +204,107 @@ def accuracy(
         f"{np.nanmedian(drift_errors):.3f} m over {len(seeds)} seeds"
     )
     return {"totals": totals, "drift_errors": drift_errors}
+
+
+def _run(cmd: list[str]) -> None:
+    import subprocess
+
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stdout[-2000:]}\n{done.stderr[-2000:]}")
+
+
+def pipeline_accuracy(
+    seeds: list[int],
+    shift: tuple[float, float],
+    extent_m: float,
+    work: Path,
+    reuse: bool,
+    workers: int,
+    verbose: bool,
+) -> dict:
+    """Samples -> ``twin run`` (to crosscheck) -> score with the pipeline's own detections."""
+    from pipeline.crosscheck.diagnose import cause_counts, diagnose
+    from pipeline.crosscheck.evaluate import load_result, score
+    from pipeline.stages.crosscheck import crosscheck_task
+
+    totals: dict[str, dict[str, int]] = {}
+    drift_errors, ci_hits, all_rows = [], 0, []
+    for seed in seeds:
+        sdir = work / f"s{seed}_{extent_m:g}m_{shift[0]:g}_{shift[1]:g}"
+        if not (sdir / "truth" / "discrepancies.json").exists():
+            _run(
+                [
+                    "twin", "sample", str(sdir), "--seed", str(seed), "--extent-m",
+                    str(extent_m), "--gsd", "0.1", "--records-shift-m", f"{shift[0]},{shift[1]}",
+                    "--log-level", "WARNING",
+                ]
+            )  # fmt: skip
+        t0 = time.perf_counter()
+        heights_layer = sdir / "out" / "stages" / "heights" / "buildings.gpkg"
+        if reuse and heights_layer.exists():
+            # the pipeline's detections of an earlier run; only the crosscheck stage's task
+            # reruns (any code change invalidates the runner's cache of every stage)
+            crosscheck_task(
+                buildings=str(heights_layer),
+                records=str(sdir / "records.geojson"),
+                mapping={"id_field": "record_id"},
+                params={},
+                coverage=str(sdir / "out" / "rasters" / "dsm.tif"),
+                working_crs=json.loads((sdir / "truth" / "discrepancies.json").read_text())["crs"],
+                ndsm=str(sdir / "out" / "rasters" / "ndsm.tif"),
+                out_path=str(sdir / "out" / "buildings.gpkg"),
+                report_path=str(sdir / "out" / "reports" / "crosscheck.json"),
+            )
+        else:
+            _run(
+                [
+                    "twin", "run", str(sdir / "workflow.yaml"), "--out", str(sdir / "out"),
+                    "--workers", str(workers), "--log-level", "WARNING",
+                    "--stages", "ingest,tile,segment,heights,crosscheck",  # no export needed
+                ]
+            )  # fmt: skip
+        secs = time.perf_counter() - t0
+        res = load_result(sdir / "out")
+        disc, truth_b = sdir / "truth" / "discrepancies.json", sdir / "truth" / "buildings.geojson"
+        s = score(res, disc, truth_b)
+        rows = diagnose(res, s, disc, truth_b)
+        for r in rows:
+            r["seed"] = seed
+        all_rows.extend(rows)
+        drift_errors.append(s.get("drift_error_m", float("nan")))
+        ci_hits += bool(s.get("drift_ci_contains_shift"))
+        for kind, v in s["kinds"].items():
+            t = totals.setdefault(kind, {"true": 0, "predicted": 0, "tp": 0})
+            for k in t:
+                t[k] += v[k]
+        print(
+            f"seed {seed}: {secs:.0f} s, drift {np.round(s.get('drift_m', [np.nan] * 2), 3)} "
+            f"error {s.get('drift_error_m', float('nan')):.3f} m, CI contains shift "
+            f"{s.get('drift_ci_contains_shift')}; errors by cause {cause_counts(rows)}",
+            flush=True,
+        )
+        if verbose:
+            for r in rows:
+                print(f"   {r}")
+    print(f"{'kind':14s} {'true':>5s} {'pred':>5s} {'tp':>5s} {'prec':>6s} {'recall':>6s}")
+    for kind, t in totals.items():
+        p = t["tp"] / t["predicted"] if t["predicted"] else float("nan")
+        r = t["tp"] / t["true"] if t["true"] else float("nan")
+        print(f"{kind:14s} {t['true']:5d} {t['predicted']:5d} {t['tp']:5d} {p:6.3f} {r:6.3f}")
+    print(
+        f"drift error: max {np.nanmax(drift_errors):.3f} m, median "
+        f"{np.nanmedian(drift_errors):.3f} m; CI contains the shift in {ci_hits}/{len(seeds)}"
+    )
+    by_kind: dict[str, dict[str, int]] = {}
+    for r in all_rows:
+        k = by_kind.setdefault(f"{r['kind']} {r['error']}", {})
+        k[r["cause"]] = k.get(r["cause"], 0) + 1
+    print("errors by kind and cause:")
+    for k, v in sorted(by_kind.items()):
+        print(f"  {k:18s} {dict(sorted(v.items()))}")
+    print(f"all errors by cause: {cause_counts(all_rows)}")
+    return {"totals": totals, "drift_errors": drift_errors, "errors": all_rows}
 
 
 def crude_detections(dsm: Path, dtm: Path, min_height_m: float = 2.5) -> gpd.GeoDataFrame:
@@ -273,6 +399,21 @@ def main(argv: list[str] | None = None) -> int:
     ac.add_argument("--shift", default="1.2,-0.7")
     ac.add_argument("--extent-m", type=float, default=400.0)
     ac.add_argument("--noise", action="store_true", help="degrade the truth footprints")
+    ac.add_argument(
+        "--ndsm", action="store_true", help="give the nDSM (merged records' part heights)"
+    )
+    pp = sub.add_parser("pipeline")
+    pp.add_argument("--seeds", default="301-303")
+    pp.add_argument("--shift", default="1.2,-0.7")
+    pp.add_argument("--extent-m", type=float, default=400.0)
+    pp.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "xc_bench")
+    pp.add_argument(
+        "--reuse",
+        action="store_true",
+        help="reuse the detections of an earlier run; rerun only the crosscheck task",
+    )
+    pp.add_argument("--workers", type=int, default=1)
+    pp.add_argument("-v", "--verbose", action="store_true", help="print every error")
     rd = sub.add_parser("realdata")
     rd.add_argument(
         "--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data"
@@ -282,7 +423,19 @@ def main(argv: list[str] | None = None) -> int:
         speed(args.n)
     elif args.mode == "accuracy":
         e, n = (float(v) for v in args.shift.split(","))
-        accuracy(_parse_seeds(args.seeds), (e, n), args.extent_m, args.noise)
+        accuracy(_parse_seeds(args.seeds), (e, n), args.extent_m, args.noise, args.ndsm)
+    elif args.mode == "pipeline":
+        e, n = (float(v) for v in args.shift.split(","))
+        args.work.mkdir(parents=True, exist_ok=True)
+        pipeline_accuracy(
+            _parse_seeds(args.seeds),
+            (e, n),
+            args.extent_m,
+            args.work,
+            args.reuse,
+            args.workers,
+            args.verbose,
+        )
     else:
         realdata(args.data)
     return 0

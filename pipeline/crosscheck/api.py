@@ -11,7 +11,7 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from pipeline.crosscheck.classify import classify
+from pipeline.crosscheck.classify import Classification, classify
 from pipeline.crosscheck.coverage import coverage_from_raster, covered_ratio
 from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.heights import compare_heights, height_tolerance, weighted_mean_by
@@ -27,6 +27,7 @@ from pipeline.crosscheck.report import (
     HeightSummary,
     RecordCounts,
 )
+from pipeline.crosscheck.zonal import part_heights
 from pipeline.errors import CRSError, InputDataError
 
 Coverage = shapely.Geometry | str | Path | None
@@ -109,6 +110,7 @@ def crosscheck(
     coverage: Coverage = None,
     params: CrosscheckParams | None = None,
     mapping: RecordsMapping | None = None,
+    ndsm: str | Path | None = None,
 ) -> CrosscheckResult:
     """Cross-check detected buildings against public records.
 
@@ -128,6 +130,12 @@ def crosscheck(
         Thresholds (defaults: :class:`CrosscheckParams`).
     mapping:
         The records mapping, only echoed in the report.
+    ndsm:
+        Optional nDSM raster (m above ground, working CRS). Given, a ``merged`` record is
+        also measured inside its own share of the detection (``part_height_percentile`` of
+        the nDSM), and the reading closer to its record height is kept: the whole
+        detection's height mixes every record under it when the segmentation merged
+        terraced houses, the part's misses the whole when the register split a building.
 
     Raises
     ------
@@ -192,6 +200,8 @@ def crosscheck(
         # a split record is compared with its detections' area-weighted height
         w_m = weighted_mean_by(cls.link_rec, det_height[cls.link_det], cls.link_inter_m2, n_rec)
         measured = np.where(split, w_m, measured)
+    if ndsm is not None:
+        measured = _part_measured(measured, rec_height, cls, det_geoms, rec_work, ndsm, params)
     rec_delta, rec_mismatch = compare_heights(measured, rec_height, rec_tol)
 
     # --- outputs ----------------------------------------------------------------------
@@ -251,6 +261,47 @@ def crosscheck(
         warnings=warnings,
     )
     return CrosscheckResult(buildings=buildings, records=out_records, report=report)
+
+
+def _part_measured(
+    measured: np.ndarray,
+    rec_height: np.ndarray,
+    cls: Classification,
+    det_geoms: np.ndarray,
+    rec_work: np.ndarray,
+    ndsm: str | Path,
+    params: CrosscheckParams,
+) -> np.ndarray:
+    """Measured heights of merged records, read two ways: the closer to the record wins.
+
+    A detection covering several records is either one building the register splits (the
+    record should then carry the whole building's height: the detection's) or neighbours
+    the segmentation merged (then only the record's own part of the detection measures it:
+    the nDSM percentile inside it). The survey cannot always tell which, so a merged
+    record's measured height is whichever reading is closer to its record height (its part
+    when the record has none); a mismatch means that neither reading supports the record.
+
+    Split records keep the area-weighted height of their detections: each detection is a
+    building measured by the heights stage, and a record covering several buildings is
+    best described by their area-weighted height (the LoD1 convention).
+    """
+    group = cls.rec_class == "merged"
+    link = group[cls.link_rec]
+    if not link.any():
+        return measured
+    ld, lr = cls.link_det[link], cls.link_rec[link]
+    order = np.argsort(lr, kind="stable")  # collections need their members grouped
+    ld, lr = ld[order], lr[order]
+    pieces = shapely.intersection(rec_work[lr], det_geoms[ld])
+    recs, inv = np.unique(lr, return_inverse=True)
+    parts = shapely.geometrycollections(pieces, indices=inv)
+    h = part_heights(parts, ndsm, params.part_height_percentile)
+    out = measured.copy()
+    whole, rh = measured[recs], rec_height[recs]
+    part_closer = np.abs(h - rh) < np.abs(whole - rh)  # False with any NaN
+    use = np.isfinite(h) & (part_closer | ~np.isfinite(rh) | ~np.isfinite(whole))
+    out[recs[use]] = h[use]
+    return out
 
 
 def _take(values: np.ndarray, idx: np.ndarray, fill: object) -> np.ndarray:

@@ -8,7 +8,8 @@ Classes (see docs/crosscheck.md):
   ``split`` too (one record covered by several detections).
 - 1:1 pairs (mutual best IoU among what is left, over significant overlaps):
   ``matched`` (IoU >= threshold, own displacement < ``offset_min_m``), ``offset`` (own
-  displacement >= ``offset_min_m`` and the outlines agree once shifted by it), or
+  displacement >= ``offset_min_m``, the outlines agree once shifted by it, and the shift
+  removes at least ``offset_explained_ratio`` of the disagreement 1 - IoU), or
   ``changed`` (overlapping but the outlines disagree even once shifted).
 - ``new``: a detection left without a record; ``missing``: a record left without a
   detection and inside coverage; ``out_of_coverage``: such a record mostly outside coverage.
@@ -130,7 +131,10 @@ def classify(
     back = translate_each(records[one.rec], -own[:, 0], -own[:, 1])
     iou_shifted = pair_iou(detections[one.det], back)
     thr = params.iou_threshold
-    is_offset = (dist >= params.offset_min_m) & (iou_shifted >= thr) & (iou_shifted > one.iou)
+    # the shift must explain the disagreement, not just nudge it: a detection missing a
+    # corner moves its centroid too, but shifting the record removes little of 1 - IoU
+    explained = (1.0 - iou_shifted) <= (1.0 - params.offset_explained_ratio) * (1.0 - one.iou)
+    is_offset = (dist >= params.offset_min_m) & (iou_shifted >= thr) & explained
     is_matched = ~is_offset & (one.iou >= thr)
     cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
     det_class[one.det] = cls

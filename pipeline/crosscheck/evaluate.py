@@ -15,6 +15,12 @@ merged         two buildings, one record                    record ``split``
 
 (The issue defines ``split`` as one record covered by several detections and ``merged`` as
 several records covered by one detection, hence the crossing of the last two rows.)
+
+Detections may be the truth footprints themselves (``id`` = truth building id) or any
+detections (the pipeline's own): the detection-side kind (``missing``) is then scored through
+a detection -> truth building link by largest overlap (see :func:`truth_links`), and every
+error can be attributed to the segmentation, the height measurement or the cross-check
+(:func:`pipeline.crosscheck.diagnose.diagnose`).
 """
 
 from __future__ import annotations
@@ -23,9 +29,13 @@ import json
 from pathlib import Path
 from typing import Any
 
+import geopandas as gpd
 import numpy as np
+import shapely
 
 from pipeline.crosscheck.api import CrosscheckResult
+from pipeline.crosscheck.matching import overlaps
+from pipeline.crosscheck.report import CrosscheckReport
 
 KIND_TO_CLASS = {
     "missing": ("detections", "new"),
@@ -35,6 +45,9 @@ KIND_TO_CLASS = {
     "split": ("records", "merged"),
     "merged": ("records", "split"),
 }
+
+#: A detection stands for a truth building when more than this share of it lies on it.
+LINK_RATIO = 0.5
 
 
 def _pr(pred: set[str], true: set[str]) -> dict[str, Any]:
@@ -50,15 +63,67 @@ def _pr(pred: set[str], true: set[str]) -> dict[str, Any]:
     }
 
 
-def score(result: CrosscheckResult, discrepancies_path: str | Path) -> dict[str, Any]:
+def truth_links(detections: gpd.GeoDataFrame, truth: gpd.GeoDataFrame) -> dict[str, str]:
+    """Detection id -> truth building id (str) of its largest overlap, for detections lying
+    more than ``LINK_RATIO`` on that building (others, e.g. trees, link to nothing).
+
+    Both frames in the working CRS (metres); ``truth`` with an ``id`` column.
+    """
+    d_geoms = np.asarray(detections.geometry.to_numpy(), dtype=object)
+    t_geoms = np.asarray(truth.geometry.to_numpy(), dtype=object)
+    ov = overlaps(d_geoms, t_geoms)
+    ok = ov.det_ratio > LINK_RATIO
+    det, rec = ov.det[ok], ov.rec[ok]
+    d_ids = detections["id"].astype(str).to_numpy()
+    t_ids = truth["id"].astype(str).to_numpy()
+    # det_ratio > 0.5 leaves at most one truth building per detection
+    return dict(zip(d_ids[det].tolist(), t_ids[rec].tolist(), strict=True))
+
+
+def load_result(out_dir: str | Path) -> CrosscheckResult:
+    """The cross-check of a pipeline run: ``buildings.gpkg`` layers and the report."""
+    out_dir = Path(out_dir)
+    report = CrosscheckReport.model_validate_json(
+        (out_dir / "reports" / "crosscheck.json").read_text()
+    )
+    gpkg = out_dir / "buildings.gpkg"
+    buildings = gpd.read_file(gpkg, layer="buildings")
+    records = gpd.read_file(gpkg, layer="records")
+    return CrosscheckResult(buildings=buildings, records=records, report=report)
+
+
+def score(
+    result: CrosscheckResult,
+    discrepancies_path: str | Path,
+    truth_buildings: str | Path | gpd.GeoDataFrame | None = None,
+) -> dict[str, Any]:
     """Precision/recall per injected kind, drift error (m) and offset-vector errors (m).
 
-    Detections must be the truth footprints with ``id`` = the truth building id (as str).
+    Parameters
+    ----------
+    result:
+        The cross-check (its ``buildings`` must carry the detections' ``id``).
+    discrepancies_path:
+        The sample's ``truth/discrepancies.json``.
+    truth_buildings:
+        The sample's ``truth/buildings.geojson`` (or frame). None: the detections ARE the
+        truth footprints (``id`` = truth building id). Given: each ``new`` detection is
+        linked to the truth building it mostly lies on; the kind ``missing`` is then scored
+        over truth building ids (a ``new`` detection on no building, e.g. a tree, is a false
+        positive under its own id, prefixed ``det:``).
     """
     truth = json.loads(Path(discrepancies_path).read_text())
     entries = truth["discrepancies"]
     recs = result.records
     ids = result.report.ids
+    link: dict[str, str] | None = None
+    if truth_buildings is not None:
+        tb = (
+            truth_buildings
+            if isinstance(truth_buildings, gpd.GeoDataFrame)
+            else gpd.read_file(truth_buildings)
+        )
+        link = truth_links(result.buildings, tb)
     out: dict[str, Any] = {"kinds": {}}
     for kind, (side, cls) in KIND_TO_CLASS.items():
         if kind == "missing":
@@ -69,6 +134,8 @@ def score(result: CrosscheckResult, discrepancies_path: str | Path) -> dict[str,
             pred = set(ids.height_mismatch_records)
         elif side == "detections":
             pred = set(ids.detections[cls])
+            if link is not None:
+                pred = {link.get(d, f"det:{d}") for d in pred}
         else:
             pred = set(ids.records[cls])
         out["kinds"][kind] = _pr(pred, true)
@@ -77,6 +144,10 @@ def score(result: CrosscheckResult, discrepancies_path: str | Path) -> dict[str,
     if d.estimated:
         out["drift_m"] = [d.east_m, d.north_m]
         out["drift_error_m"] = float(np.hypot(d.east_m - shift[0], d.north_m - shift[1]))
+        inside = (d.east_ci_m[0] <= shift[0] <= d.east_ci_m[1]) and (
+            d.north_ci_m[0] <= shift[1] <= d.north_ci_m[1]
+        )
+        out["drift_ci_contains_shift"] = bool(inside)
     out["records_shift_m"] = shift
     # offset vectors of correctly found offset records against the injected ones
     by_id = recs.set_index("record_id")
@@ -92,3 +163,8 @@ def score(result: CrosscheckResult, discrepancies_path: str | Path) -> dict[str,
     ]
     out["offset_vector_error_m_max"] = max(errs) if errs else None
     return out
+
+
+def unshifted(geoms: np.ndarray, shift: tuple[float, float]) -> np.ndarray:
+    """Record footprints moved back by the sample's global ``records_shift_m`` (m)."""
+    return shapely.transform(geoms, lambda xy: xy - np.asarray(shift, float))

@@ -85,6 +85,17 @@ class CrosscheckParams(BaseModel):
             "long, and whose outlines agree once shifted, is 'offset', m."
         ),
     )
+    offset_explained_ratio: float = Field(
+        0.3,
+        gt=0,
+        le=1,
+        description=(
+            "Shifting the record by its own displacement must remove at least this share of "
+            "the outline disagreement (1 - IoU) for 'offset': a detection that lacks a "
+            "corner also moves its centroid, but shifting explains little of its IoU loss "
+            "(~10 %; true 1-3 m offsets under +-0.4 m outline noise: >= 45 %)."
+        ),
+    )
     height_tolerance_m: float = Field(
         1.5, ge=0, description="Heights agree within max(this, ratio x record height), m."
     )
@@ -97,6 +108,15 @@ class CrosscheckParams(BaseModel):
         description=(
             "For heights derived from storeys only, the tolerance is at least this many "
             "storeys (x storey_height_m): a storey count says nothing about the roof."
+        ),
+    )
+    part_height_percentile: float = Field(
+        70.0,
+        ge=0,
+        le=100,
+        description=(
+            "With an nDSM: percentile (like the heights stage's LoD1.2 default) of the nDSM "
+            "inside a merged record's own part of the detection: its measured height."
         ),
     )
     apply_drift: bool = Field(

@@ -82,16 +82,21 @@ class RecordCounts(_Model):
 class DriftEstimate(_Model):
     """Global translation of the records relative to the survey: record minus detection."""
 
-    estimated: bool = Field(description="False when too few clean 1:1 pairs.")
+    estimated: bool = Field(description="False when too few agreeing overlap groups.")
     applied: bool = Field(description="Whether it was removed before classifying.")
     east_m: float | None
     north_m: float | None
     east_ci_m: tuple[float, float] | None = Field(description="Confidence interval, m.")
     north_ci_m: tuple[float, float] | None
     confidence: float
-    pairs: int = Field(ge=0, description="Clean 1:1 pairs used.")
+    pairs: int = Field(
+        ge=0,
+        description=(
+            "Overlap groups used: clean 1:1 pairs and split/merged groups whose unions agree."
+        ),
+    )
     spread_m: float | None = Field(
-        description="Median distance of the pairs' displacements from the estimate, m."
+        description="Median distance of the groups' displacements from the estimate, m."
     )
     method: str
 

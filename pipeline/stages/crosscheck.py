@@ -1,10 +1,11 @@
 """Stage ``crosscheck``: buildings against public building records.
 
 One task for the whole survey (matching is vectorised with an STRtree: 100,000 x 100,000 in
-about 10 s). It reads the ``buildings`` layer (with heights), the records
-(``inputs.records`` with ``inputs.records_mapping``), and the DSM's valid area as coverage, and
-writes the final ``buildings.gpkg`` (layers ``buildings`` with match columns and ``records``
-with each record's status) and ``reports/crosscheck.json``. Without records the buildings are
+10-20 s). It reads the ``buildings`` layer (with heights), the records (``inputs.records``
+with ``inputs.records_mapping``), the DSM's valid area as coverage and the nDSM (merged
+records are also measured in their own part), and writes the final ``buildings.gpkg``
+(layers ``buildings`` with match columns and ``records`` with each record's status) and
+``reports/crosscheck.json``. Without records the buildings are
 published unchanged and no report is written.
 """
 
@@ -32,6 +33,7 @@ def crosscheck_task(
     params: Mapping[str, Any],
     coverage: str,
     working_crs: str,
+    ndsm: str | None = None,
     out_path: str,
     report_path: str,
 ) -> dict[str, Any]:
@@ -49,6 +51,7 @@ def crosscheck_task(
         coverage=coverage,
         params=CrosscheckParams.model_validate(dict(params)),
         mapping=RecordsMapping.model_validate(dict(mapping)),
+        ndsm=ndsm,
     )
     write_gpkg(
         {"buildings": result.buildings, "records": result.records},
@@ -80,6 +83,8 @@ class CrosscheckStage:
     def plan(self, ctx: StageContext) -> StagePlan:
         records = ctx.workflow.inputs.records
         buildings = ctx.path("buildings")
+        # heights of merged/split records are measured inside their own part of the nDSM
+        ndsm = ctx.path("ndsm") if "ndsm" in ctx.artifacts else None
         outputs = (BUILDINGS, REPORT) if records is not None else (BUILDINGS,)
         results = yield [
             TaskSpec(
@@ -96,11 +101,17 @@ class CrosscheckStage:
                     "params": ctx.workflow.stages.crosscheck.model_dump(mode="json"),
                     "coverage": str(ctx.path("dsm")),
                     "working_crs": ctx.survey.grid.crs,
+                    "ndsm": str(ndsm) if ndsm is not None else None,
                     "out_path": str(ctx.out_dir / BUILDINGS),
                     "report_path": str(ctx.out_dir / REPORT),
                 },
                 outputs=outputs,
-                inputs=(buildings, ctx.path("dsm"), *((records,) if records else ())),
+                inputs=(
+                    buildings,
+                    ctx.path("dsm"),
+                    *((ndsm,) if ndsm is not None else ()),
+                    *((records,) if records else ()),
+                ),
             )
         ]
         artifacts = {"buildings": BUILDINGS}

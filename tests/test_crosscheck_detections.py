@@ -1,0 +1,184 @@
+"""Cross-check behaviour with imperfect (segmentation-like) detections, and the scoring of
+pipeline detections against a sample's truth (metres, EPSG:32633)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import geopandas as gpd
+import numpy as np
+import pytest
+import rasterio
+import shapely
+from rasterio.transform import from_origin
+
+from pipeline.crosscheck import CrosscheckParams, crosscheck
+from pipeline.crosscheck.classify import classify
+from pipeline.crosscheck.diagnose import cause_counts, diagnose
+from pipeline.crosscheck.drift import estimate_drift
+from pipeline.crosscheck.evaluate import score, truth_links
+from pipeline.crosscheck.matching import overlaps, translate_each
+from pipeline.crosscheck.zonal import part_heights
+
+CRS = "EPSG:32633"
+X0, Y0 = 500_000.0, 5_000_000.0
+
+
+def box(x: float, y: float, w: float = 10.0, h: float = 8.0) -> shapely.Polygon:
+    return shapely.box(X0 + x, Y0 + y, X0 + x + w, Y0 + y + h)
+
+
+def test_missing_corner_is_not_an_offset() -> None:
+    # a 20 x 8 m record; the detection lacks a 3 m end and sits 0.3 m off: its centroid
+    # moves 1.8 m, and shifting the record by that lifts the IoU only from 0.82 to 0.85
+    rec = np.array([box(0, 0, 20, 8), box(100, 0, 20, 8)])
+    det = np.array([box(-0.3, 0, 17, 8), box(101.5, 0, 20, 8)])  # second: a true 1.5 m offset
+    cls = classify(det, rec, overlaps(det, rec), np.ones(2), CrosscheckParams())
+    assert cls.rec_class.tolist() == ["matched", "offset"]
+    assert np.hypot(cls.rec_offset_e[0], cls.rec_offset_n[0]) == pytest.approx(1.8)
+    # without the test of what the shift explains, the corner would read as an offset
+    loose = CrosscheckParams(offset_explained_ratio=1e-9)
+    cls = classify(det, rec, overlaps(det, rec), np.ones(2), loose)
+    assert cls.rec_class.tolist() == ["offset", "offset"]
+
+
+def _terraces(n_rows: int, shift: tuple[float, float]):
+    """Rows of 4 terraced houses: one detection per row, one record per house (+ shift)."""
+    dets, recs = [], []
+    for k in range(n_rows):
+        y = k * 30.0
+        dets.append(box(0, y, 32, 9))
+        recs += [box(8 * i + shift[0], y + shift[1], 8, 9) for i in range(4)]
+    return np.array(dets), np.array(recs)
+
+
+def test_drift_from_merged_rows_without_any_clean_pair() -> None:
+    dets, recs = _terraces(8, (1.2, -0.7))
+    d = estimate_drift(dets, recs, CrosscheckParams())
+    assert d.estimate.estimated and d.estimate.pairs == 8
+    assert (d.estimate.east_m, d.estimate.north_m) == pytest.approx((1.2, -0.7))
+    lo, hi = d.estimate.east_ci_m
+    assert lo - 1e-6 <= 1.2 <= hi + 1e-6
+
+
+def test_drift_groups_need_agreeing_unions() -> None:
+    # a row detection that also holds an unrecorded 32 x 20 m yard: its union disagrees
+    dets, recs = _terraces(6, (0.5, 0.5))
+    dets[0] = shapely.union(dets[0], box(0, -20, 32, 20))
+    d = estimate_drift(dets, recs, CrosscheckParams(drift_min_iou=0.5))
+    assert d.estimate.pairs == 5
+    assert (d.estimate.east_m, d.estimate.north_m) == pytest.approx((0.5, 0.5))
+
+
+def _ndsm(path: Path, heights: list[tuple[shapely.Polygon, float]]) -> Path:
+    """A 0.5 m nDSM over the test area with given heights inside polygons (0 elsewhere)."""
+    from rasterio import features
+
+    transform = from_origin(X0 - 10, Y0 + 60, 0.5, 0.5)
+    shape = (140, 140)
+    arr = np.zeros(shape, np.float32)
+    for geom, h in heights:
+        mask = features.geometry_mask([geom], shape, transform, invert=True)
+        arr[mask] = h
+    with rasterio.open(
+        path, "w", driver="GTiff", width=shape[1], height=shape[0], count=1,
+        dtype="float32", crs=CRS, transform=transform, nodata=np.nan,
+    ) as dst:  # fmt: skip
+        dst.write(arr, 1)
+    return path
+
+
+def test_part_heights_percentile_and_empty(tmp_path: Path) -> None:
+    nd = _ndsm(tmp_path / "ndsm.tif", [(box(0, 0, 10, 10), 6.0), (box(10, 0, 10, 10), 12.0)])
+    parts = np.array([box(0, 0, 10, 10), box(5, 0, 10, 10), shapely.Polygon(), None])
+    h = part_heights(parts, nd, 70)
+    assert h[0] == pytest.approx(6.0) and h[1] == pytest.approx(12.0)
+    assert np.isnan(h[2:]).all()
+    # overlapping parts are each measured whole
+    h = part_heights(np.array([box(0, 0, 20, 10), box(10, 0, 10, 10)]), nd, 20)
+    assert h.tolist() == pytest.approx([6.0, 12.0])
+
+
+def test_merged_records_measured_in_their_own_part(tmp_path: Path) -> None:
+    # the segmentation merged a 6 m and a 12 m house; the blob's height (10 m) fits only one
+    a, b = box(0, 0, 10, 10), box(10, 0, 10, 10)
+    nd = _ndsm(tmp_path / "ndsm.tif", [(a, 6.0), (b, 12.0)])
+    dets = gpd.GeoDataFrame({"id": ["d"], "height": [10.0]}, geometry=[box(0, 0, 20, 10)], crs=CRS)
+    recs = gpd.GeoDataFrame(
+        {"record_id": ["a", "b"], "record_height": [6.2, 11.2]}, geometry=[a, b], crs=CRS
+    )
+    whole = crosscheck(dets, recs).records
+    assert whole["status"].tolist() == ["merged", "merged"]
+    assert whole["height_mismatch"].tolist() == [True, False]  # 10 vs 6.2 m
+    parts = crosscheck(dets, recs, ndsm=nd).records
+    assert parts["measured_height"].tolist() == pytest.approx([6.0, 12.0])
+    assert not parts["height_mismatch"].any()
+    # a register that splits one two-level building gives both parts the whole's height:
+    # the detection's reading supports them, so no mismatch either
+    recs["record_height"] = [10.2, 10.2]
+    split = crosscheck(dets, recs, ndsm=nd).records
+    assert split["measured_height"].tolist() == pytest.approx([10.0, 10.0])
+    assert not split["height_mismatch"].any()
+    # a record both readings contradict is a mismatch
+    recs["record_height"] = [10.2, 3.0]
+    assert crosscheck(dets, recs, ndsm=nd).records["height_mismatch"].tolist() == [False, True]
+
+
+def test_score_and_diagnose_with_own_detections(tmp_path: Path) -> None:
+    """Detections with their own ids: linked to truth buildings, errors attributed."""
+    truth_geoms = [box(40 * i, 0) for i in range(6)] + [box(0, 40), box(10, 40)]
+    truth = gpd.GeoDataFrame(
+        {"id": list(range(1, 9)), "height": [8.0] * 8}, geometry=truth_geoms, crs=CRS
+    )
+    # records for buildings 1-5 and one for each of 7 and 8; building 6 has no record
+    recs = gpd.GeoDataFrame(
+        {"record_id": [f"R{i}" for i in [1, 2, 3, 4, 5, 7, 8]], "record_height": 8.0},
+        geometry=[truth_geoms[i] for i in [0, 1, 2, 3, 4, 6, 7]],
+        crs=CRS,
+    )
+    # the segmentation: 1-4 fine, 5 missed, 6 found (not recorded), 7+8 merged, a tree
+    det_geoms = [*truth_geoms[:4], truth_geoms[5], box(0, 40, 20, 8), box(300, 300, 5, 5)]
+    dets = gpd.GeoDataFrame(
+        {"id": [f"d{i}" for i in range(7)], "height": 8.0}, geometry=det_geoms, crs=CRS
+    )
+    disc = tmp_path / "discrepancies.json"
+    disc.write_text(
+        json.dumps(
+            {
+                "crs": CRS,
+                "records_shift_m": [0.0, 0.0],
+                "discrepancies": [
+                    {"record_id": None, "building_ids": [6], "kind": "missing", "offset_m": None},
+                ],
+            }  # fmt: skip
+        )
+    )
+    assert truth_links(dets, truth) == {f"d{i}": str(i + 1) for i in range(4)} | {"d4": "6"}
+    res = crosscheck(dets, recs)
+    s = score(res, disc, truth)
+    miss = s["kinds"]["missing"]
+    assert miss["tp"] == 1 and miss["false_positives"] == ["det:d6"]  # the tree
+    assert s["kinds"]["demolished"]["false_positives"] == ["R5"]  # building 5 not detected
+    assert s["kinds"]["split"]["false_positives"] == ["R7", "R8"]  # 7 + 8 merged by the seg
+    rows = diagnose(res, s, disc, truth)
+    assert cause_counts(rows) == {
+        "segmentation:false_detection": 1,
+        "segmentation:merged": 2,
+        "segmentation:missed": 1,
+    }
+
+
+def test_noisy_outline_offsets_unchanged() -> None:
+    """Real offsets survive segmentation-like outline noise (+-0.3 m edges)."""
+    rng = np.random.default_rng(3)
+    n = 40
+    xs = (np.arange(n) % 8) * 40.0
+    ys = (np.arange(n) // 8) * 40.0
+    rec = np.array([box(x, y, 14, 9) for x, y in zip(xs, ys, strict=True)])
+    off = np.zeros((n, 2))
+    off[::5] = [2.0, 0.0]  # 8 offsets of 2 m
+    det = translate_each(rec, -off[:, 0], -off[:, 1])
+    det = shapely.buffer(det, rng.uniform(-0.3, 0.3, n), join_style="mitre")
+    cls = classify(det, rec, overlaps(det, rec), np.ones(n), CrosscheckParams())
+    assert ((cls.rec_class == "offset") == (off[:, 0] > 0)).all()
