@@ -2,6 +2,8 @@
 
     python bench/segment_accuracy.py synthetic [--seeds 1,2,3,4,5] [--model M] [--modes ...]
     python bench/segment_accuracy.py real --mtp /tmp/mtp --delft /tmp/delft
+    python bench/segment_accuracy.py synthetic --lidar --model building-ndsm-unet8 --modes fused
+    python bench/segment_accuracy.py real --lidar-models building-ndsm-unet8
 
 ``synthetic``: 400 m x 400 m at 0.1 m samples of seeds never used in training (training uses
 1000+, validation 1900+), scored against truth/buildings.geojson.
@@ -21,6 +23,8 @@ from pathlib import Path
 import geopandas as gpd
 import numpy as np
 import rasterio
+import shapely
+from rasterio.features import rasterize
 
 from pipeline.evaluation import evaluate, footprints_from_class_raster
 from pipeline.sample import generate_sample
@@ -57,7 +61,7 @@ def synthetic(a: argparse.Namespace) -> list[dict]:
             if not (d / "dsm.tif").exists():
                 generate_sample(d, seed=s, extent_m=400.0, gsd_m=0.1)
             r, t, crs = read_survey(d)
-            if mode == "rule":
+            if mode == "rule" or a.lidar:
                 r = {"ndsm": r["ndsm"], "dsm": r["dsm"]}
             gdf, _ = segment_arrays(r, t, crs, card=card, session=session, params=params)
             rep = evaluate(gdf, gpd.read_file(d / "truth" / "buildings.geojson"), gsd_m=0.1)
@@ -85,6 +89,15 @@ def _read_out(out: Path) -> tuple[dict, object, str]:
     return r, t, crs
 
 
+def bgt_valid(truth: gpd.GeoDataFrame, valid: tuple) -> tuple:
+    """Valid area limited to the BGT-mapped blocks (BGT footprints + 2 m): the file maps only
+    part of the survey's buildings, so elsewhere every detection would count as false."""
+    mask, transform = valid
+    cov = shapely.union_all(truth.geometry.values).buffer(2.0)
+    inside = rasterize([(cov, 1)], out_shape=mask.shape, transform=transform).astype(bool)
+    return mask & inside, transform
+
+
 def real(a: argparse.Namespace) -> list[dict]:
     rows = []
     cases = []
@@ -98,19 +111,23 @@ def real(a: argparse.Namespace) -> list[dict]:
             valid = (src.read_masks(1) > 0, src.transform)
         tg, tmask, tt = footprints_from_class_raster(out / "rasters" / "classes.tif")
         modes = ["fused", "model", "rule"] if "ortho" in r else ["rule"]
-        for mode in modes:
-            card, session = load_model("ndsm-rule" if mode == "rule" else a.model)
-            rr = r if mode != "rule" else {k: v for k, v in r.items() if k != "ortho"}
-            gdf, _ = segment_arrays(
-                rr, t, crs, card=card, session=session, params=SegmentParams(fusion=mode)
-            )
+        runs = [(m, "ndsm-rule" if m == "rule" else a.model, {}) for m in modes]
+        runs += [("rule", "ndsm-rule", {"split_step_rule_m": 0.5})]  # building parts
+        runs += [("fused", m, {}) for m in a.lidar_models.split(",") if m]
+        for mode, model, extra in runs:
+            card, session = load_model(model)
+            lidar = mode == "rule" or model != a.model
+            rr = r if not lidar else {k: v for k, v in r.items() if k != "ortho"}
+            params = SegmentParams(fusion=mode, **extra)
+            gdf, _ = segment_arrays(rr, t, crs, card=card, session=session, params=params)
+            tag = f"{name} {card.source} {mode}" + "".join(f" {k}={v}" for k, v in extra.items())
             rep = evaluate(gdf, tg, truth_mask=(tmask, tt), valid=valid)
-            rows.append(_row(rep, f"{name} {card.source} {mode} vs class-6"))
+            rows.append(_row(rep, f"{tag} vs class-6"))
             print(json.dumps(rows[-1]), flush=True)
             if vector_truth is not None:
                 truth = gpd.read_file(vector_truth)
-                rep = evaluate(gdf, truth, valid=valid, gsd_m=0.5)
-                rows.append(_row(rep, f"{name} {card.source} {mode} vs BGT"))
+                rep = evaluate(gdf, truth, valid=bgt_valid(truth, valid), gsd_m=0.5)
+                rows.append(_row(rep, f"{tag} vs BGT (where BGT maps buildings)"))
                 print(json.dumps(rows[-1]), flush=True)
     return rows
 
@@ -121,6 +138,10 @@ def main() -> None:
     ap.add_argument("--seeds", default="1,2,3,4,5")
     ap.add_argument("--model", default="building-rgbn-unet8")
     ap.add_argument("--modes", default="fused,model,rule")
+    ap.add_argument("--lidar", action="store_true", help="synthetic: drop the imagery")
+    ap.add_argument(
+        "--lidar-models", default="", help="real: also these nDSM-only models (comma list)"
+    )
     ap.add_argument("--cache", type=Path, default=Path("/tmp/twin-bench-segment/test"))
     ap.add_argument("--mtp", type=Path, default=Path("/tmp/mtp"))
     ap.add_argument("--delft", type=Path, default=Path("/tmp/delft"))

@@ -14,3 +14,9 @@ CACHE=${TWIN_TRAIN_CACHE:-/tmp/twin-train-cache}
 # static int8 (QDQ) variant, calibrated on training seeds only
 "$PY" -m pipeline.segmentation.train.quantise building-rgbn-unet8 \
   pipeline/models/building-rgbn-unet8-int8.onnx --seeds 1000-1003 --cache "$CACHE"
+# nDSM-only variant for surveys without imagery (opt-in with `model: building-ndsm-unet8`;
+# the default fallback stays the nDSM rule, which does better on the real lidar survey)
+"$PY" -m pipeline.segmentation.train --name building-ndsm-unet8 --version 1.0.0 \
+  --channels ndsm,dsm_slope,ndsm_rough --gsd-m 0.25 --width 8 \
+  --train-seeds 1000-1039 --val-seeds 1900-1901 --extent-m 200 \
+  --epochs 8 --patches 320 --patch-px 192 --batch 8 --lr 3e-3 --edge-weight 2 --wall-weight 8 --seed 0 --threads 1 --cache "$CACHE"

@@ -158,3 +158,48 @@ def build_channels(
         else:
             out.append(excess_green(layers["red"], layers["green"], layers["blue"]))
     return np.stack(out).astype(np.float32, copy=False), valid
+
+
+def window_layers(
+    rasters: Mapping[str, np.ndarray], names: Sequence[str] | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray | None]]:
+    """Raw layers of a window without float copies, and their validity masks.
+
+    Like :func:`layers_from_rasters` but for speed on full-resolution windows: ``red``,
+    ``green``, ``blue`` stay uint8 views of ``ortho`` (validity: alpha > 0), ``ndsm``/``dsm``
+    float32 with NaN set only when they hold nodata (copied only then). The mask of a layer is
+    None when every pixel is valid. ``names`` limits the layers returned (None = all).
+    """
+    want = set(names) if names is not None else None
+    layers: dict[str, np.ndarray] = {}
+    valid: dict[str, np.ndarray | None] = {}
+    if "ortho" in rasters:
+        ortho = np.asarray(rasters["ortho"])
+        if ortho.ndim != 3 or ortho.shape[0] not in (3, 4) or ortho.dtype != np.uint8:
+            # unusual imagery: the general (copying) path
+            full = layers_from_rasters({"ortho": ortho})
+            for k, v in full.items():
+                if want is None or k in want:
+                    layers[k], valid[k] = v, np.isfinite(v)
+        else:
+            ok = ortho[3] > 0 if ortho.shape[0] == 4 else None
+            if ok is not None and ok.all():
+                ok = None
+            for i, name in enumerate(("red", "green", "blue")):
+                if want is None or name in want:
+                    layers[name], valid[name] = ortho[i], ok
+    for name in SPECTRAL:
+        if name in rasters and name not in layers and (want is None or name in want):
+            layers[name] = _as_float(rasters[name], None)
+            valid[name] = np.isfinite(layers[name])
+    for name in ("ndsm", "dsm"):
+        if name in rasters and (want is None or name in want):
+            a = np.asarray(rasters[name], dtype=np.float32)
+            bad = ~np.isfinite(a) | (a == np.float32(NODATA_M))
+            if bad.any():
+                a = a.copy()
+                a[bad] = np.nan
+                layers[name], valid[name] = a, ~bad
+            else:
+                layers[name], valid[name] = a, None
+    return layers, valid

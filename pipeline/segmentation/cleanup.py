@@ -3,14 +3,18 @@
 Order: opening (removes thin false positives: fences, wires, tree fringes), holes smaller than
 ``max_hole_m2`` filled (larger holes that do not touch the window border are courtyards and
 stay), components below ``min_area_m2`` dropped. Touching buildings are split on seeds: the
-mask minus the model's edge class (``interior``) and, optionally, minus nDSM steps; every mask
-pixel then joins the seed that reaches it first by 3x3 growth inside the mask.
+mask minus the model's edge class (``interior``) and minus nDSM steps (``split_step``); every
+mask pixel then joins the seed that reaches it first by 3x3 growth inside the mask. The step
+split also cuts multi-level roofs at their level changes, so touching parts of one roof
+material (same sunlit chromaticity, :func:`merge_same_material`) merge again.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from pipeline.segmentation.params import SegmentParams
 
 
 def _disc(radius_px: int) -> np.ndarray:
@@ -131,42 +135,31 @@ def grow_labels(labels: np.ndarray, mask: np.ndarray, iterations: int) -> np.nda
     maskf = mask.astype(np.float32)
     k = np.ones((3, 3), np.uint8)
     for _ in range(iterations):
-        nxt = np.where(grown > 0, grown, cv2.dilate(grown, k) * maskf)
+        # = np.where(grown > 0, grown, dilate(grown) * mask), without the temporaries
+        nxt = cv2.dilate(grown, k)
+        nxt *= maskf
+        np.copyto(nxt, grown, where=grown > 0)
         if np.array_equal(nxt, grown):
             break
         grown = nxt
     return grown.astype(np.int32)
 
 
-def merge_similar_neighbours(
-    labels: np.ndarray, colour: np.ndarray, max_distance: float
-) -> np.ndarray:
-    """Merge touching instances whose mean colours differ by less than ``max_distance``.
-
-    ``colour`` is (C, H, W) (e.g. red, green, blue 0-255, NaN = nodata). A shared wall between
-    terraced buildings usually separates two roofs of different colour; the level steps of one
-    multi-level building do not. Adjacency is 4-neighbour; merging is transitive (union-find on
-    the label pairs).
-    """
-    n = int(labels.max()) + 1
-    if n <= 2:
-        return labels
+def touching_pairs(labels: np.ndarray) -> np.ndarray:
+    """(k, 2) int array of unique 4-adjacent label pairs (a < b, both > 0)."""
     pairs = []
     for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1], labels[1:])):
         touch = (a != b) & (a > 0) & (b > 0)
         if touch.any():
             pairs.append(np.stack([a[touch], b[touch]], 1))
     if not pairs:
-        return labels
-    pairs = np.unique(np.sort(np.concatenate(pairs), axis=1), axis=0)
-    flat = labels.ravel()
-    counts = np.bincount(flat, minlength=n).astype(np.float64)
-    means = []
-    for band in colour:
-        v = np.nan_to_num(band, nan=0.0).ravel()
-        means.append(np.bincount(flat, weights=v, minlength=n) / np.maximum(counts, 1))
-    means = np.stack(means, 1)
-    d = np.linalg.norm(means[pairs[:, 0]] - means[pairs[:, 1]], axis=1)
+        return np.empty((0, 2), np.int64)
+    return np.unique(np.sort(np.concatenate(pairs), axis=1), axis=0)
+
+
+def merge_pairs(labels: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """Relabel so that every pair in ``pairs`` shares a label (transitive, union-find)."""
+    n = int(labels.max()) + 1
     parent = np.arange(n)
 
     def find(i: int) -> int:
@@ -175,9 +168,110 @@ def merge_similar_neighbours(
             i = parent[i]
         return i
 
-    for i, j in pairs[d < max_distance]:  # few pairs per window
+    for i, j in pairs:  # few pairs per window
         ri, rj = find(int(i)), find(int(j))
         if ri != rj:
             parent[max(ri, rj)] = min(ri, rj)
     roots = np.array([find(i) for i in range(n)])
     return roots[labels].astype(np.int32)
+
+
+def _mean_colours(labels: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """(n, C) mean colour per label (NaN counted as 0: nodata pixels are not building)."""
+    n = int(labels.max()) + 1
+    flat = labels.ravel()
+    counts = np.bincount(flat, minlength=n).astype(np.float64)
+    means = [
+        np.bincount(flat, weights=np.nan_to_num(b, nan=0.0).ravel(), minlength=n)
+        / np.maximum(counts, 1)
+        for b in colour
+    ]
+    return np.stack(means, 1)
+
+
+def merge_similar_neighbours(
+    labels: np.ndarray, colour: np.ndarray, max_distance: float
+) -> np.ndarray:
+    """Merge touching instances whose mean colours differ by less than ``max_distance``.
+
+    ``colour`` is (C, H, W) (e.g. red, green, blue 0-255, NaN = nodata). Adjacency is
+    4-neighbour; merging is transitive (union-find on the label pairs).
+    """
+    if int(labels.max()) < 2:
+        return labels
+    pairs = touching_pairs(labels)
+    if not len(pairs):
+        return labels
+    means = _mean_colours(labels, colour)
+    d = np.linalg.norm(means[pairs[:, 0]] - means[pairs[:, 1]], axis=1)
+    return merge_pairs(labels, pairs[d < max_distance])
+
+
+def merge_same_material(labels: np.ndarray, rgb: np.ndarray, chroma_max: float) -> np.ndarray:
+    """Merge touching instances whose roofs have the same chromaticity.
+
+    The level parts of one multi-level building share the roof material but differ in
+    brightness (lower levels lie in the shadow of higher ones, and shading changes with
+    slope); terraced neighbours are separate roofs, usually of another material. The mean
+    chromaticity ``(r, g, b) / (r + g + b)`` is nearly invariant to shading, so parts whose
+    chromaticities differ by less than ``chroma_max`` (Euclidean, 0..1 units; 0.02 chosen on
+    validation seeds 1902-1903) are one building. ``rgb`` is (3, H, W), 0-255, NaN = nodata.
+    """
+    if int(labels.max()) < 2:
+        return labels
+    pairs = touching_pairs(labels)
+    if not len(pairs):
+        return labels
+    chroma = _sunlit_chroma(labels, rgb)
+    d = np.linalg.norm(chroma[pairs[:, 0]] - chroma[pairs[:, 1]], axis=1)
+    return merge_pairs(labels, pairs[d < chroma_max])
+
+
+def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """(n, 3) mean chromaticity per label of its pixels at least as bright as its mean.
+
+    Cast shadows are darker and tinted by the sky; the brighter half of a part is sunlit.
+    """
+    n = int(labels.max()) + 1
+    # building pixels only (a fraction of the window); label 0 gets chroma 0 as before
+    idx = np.flatnonzero(labels)
+    flat = labels.ravel()[idx]
+    rgb = np.nan_to_num(np.asarray(rgb).reshape(3, -1)[:, idx].astype(np.float32), nan=0.0)
+    bright = rgb.sum(0)
+    counts = np.maximum(np.bincount(flat, minlength=n), 1)
+    mean_b = np.bincount(flat, weights=bright, minlength=n) / counts
+    lit = bright >= mean_b[flat]
+    chroma = rgb[:, lit] / np.maximum(bright[lit], 1e-6)
+    n_lit = np.maximum(np.bincount(flat[lit], minlength=n), 1)
+    return np.stack([np.bincount(flat[lit], weights=c, minlength=n) / n_lit for c in chroma], 1)
+
+
+def merge_building_parts(
+    labels: np.ndarray, layers: dict[str, np.ndarray], params: SegmentParams
+) -> np.ndarray:
+    """Re-merge split parts of one building by roof material (needs red, green, blue).
+
+    ``merge_chroma_max`` (:func:`merge_same_material`) first, then ``merge_colour_max``
+    (:func:`merge_similar_neighbours`); without imagery the labels are returned unchanged.
+    """
+    if not all(c in layers for c in ("red", "green", "blue")):
+        return labels
+    rgb = np.stack([layers[c] for c in ("red", "green", "blue")])
+    if params.merge_chroma_max is not None:
+        labels = merge_same_material(labels, rgb, params.merge_chroma_max)
+    if params.merge_colour_max is not None:
+        labels = merge_similar_neighbours(labels, rgb, params.merge_colour_max)
+    return labels
+
+
+def split_step(params: SegmentParams, layers: dict[str, np.ndarray], *, rule: bool) -> float | None:
+    """nDSM step (m) at which touching buildings are split in this window, or None.
+
+    The rule uses ``split_step_rule_m``. A model uses ``split_step_m`` only with imagery:
+    without colour nothing re-merges the level parts of one multi-level roof.
+    """
+    if rule:
+        return params.split_step_rule_m
+    if not all(c in layers for c in ("red", "green", "blue")):
+        return None
+    return params.split_step_m

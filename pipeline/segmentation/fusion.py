@@ -11,7 +11,9 @@ Every cue is a soft gate in [0, 1] (a logistic step, so the fused value stays a 
     roofs are locally planar: ``rough`` is the median over ``roughness_window_m`` (2.25 m) of
     |nDSM - 3x3 mean| (model grid), high in tree crowns and low on roofs even at their edges.
 
-``fused``  ``p = p_model * g_height * g_veg`` (``* g_rough`` if ``roughness_in_fused``)
+``fused``  ``p = p_model * g_height`` (``* g_veg`` if ``exg_in_fused``, ``* g_rough`` if
+           ``roughness_in_fused``; both off by default: the model sees colour and nDSM, and
+           the excess-green gate removed green roofs)
 ``model``  ``p = p_model``
 ``rule``   ``p = g_height * g_rough * g_veg`` -- the nDSM rule for surveys without a model
            or without imagery (then ``g_veg = 1``).
@@ -39,10 +41,13 @@ def height_gate(ndsm: np.ndarray, params: SegmentParams) -> np.ndarray:
     cheaper on full-resolution windows. NaN nDSM -> 0.
     """
     s = np.float32(params.height_softness_m)
-    g = (ndsm - np.float32(params.min_height_m)) / (2 * s) + np.float32(0.5)
-    np.clip(g, 0.0, 1.0, out=g)
-    g[np.isnan(g)] = 0.0
-    return g.astype(np.float32, copy=False)
+    g = np.subtract(ndsm, np.float32(params.min_height_m), dtype=np.float32)
+    g /= 2 * s
+    g += np.float32(0.5)
+    # in place, no temporaries (full-resolution windows); fmax maps NaN to 0
+    np.fmax(g, np.float32(0.0), out=g)
+    np.minimum(g, np.float32(1.0), out=g)
+    return g
 
 
 def vegetation_gate(layers: Mapping[str, np.ndarray], params: SegmentParams) -> np.ndarray | None:
@@ -75,7 +80,7 @@ def model_grid_gates(
     layers: Mapping[str, np.ndarray], params: SegmentParams, *, rule: bool, gsd_m: float = 0.25
 ) -> np.ndarray | None:
     """Product of the gates computed on the model grid (vegetation, roughness), or None."""
-    gates = [vegetation_gate(layers, params)]
+    gates = [vegetation_gate(layers, params) if rule or params.exg_in_fused else None]
     if rule or params.roughness_in_fused:
         gates.append(roughness_gate(layers["ndsm"], params, gsd_m))
     gates = [g for g in gates if g is not None]

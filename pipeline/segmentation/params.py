@@ -31,6 +31,11 @@ class SegmentParams(BaseModel):
         0.33, description="Excess-green gate centre (vegetation above it); None = no gate."
     )
     exg_softness: float = Field(0.03, gt=0.0)
+    exg_in_fused: bool = Field(
+        False,
+        description="Apply the excess-green gate to the model too (always used by the rule); "
+        "off: the model sees the colours, and the gate removed green roofs.",
+    )
     roughness_max_m: float | None = Field(
         0.15, description="Roughness gate centre (windowed median), metres; None = no gate."
     )
@@ -53,11 +58,18 @@ class SegmentParams(BaseModel):
         0.7, gt=0.0, lt=1.0, description="Seeds: interior-class probability >= this."
     )
     merge_colour_max: float | None = Field(
-        15.0,
+        None,
         description="Re-merge touching split parts whose mean RGB differ less (0-255); None=off.",
     )
+    merge_chroma_max: float | None = Field(
+        0.02,
+        description="Re-merge touching split parts whose sunlit mean chromaticity differ less "
+        "(0..1; the same roof material); None = off.",
+    )
     split_step_m: float | None = Field(
-        None, description="Also split where the nDSM steps by more than this; None = off."
+        0.5,
+        description="Also split where the nDSM steps by more than this (parts of one roof are "
+        "re-merged by material); None = off.",
     )
     split_step_rule_m: float | None = Field(
         None, description="Step split of the nDSM rule (it has no edge class); None = off."

@@ -20,29 +20,57 @@ def model_shape(shape: tuple[int, int], gsd_m: float, model_gsd_m: float) -> tup
 
 
 def to_model_grid(
-    layers: Mapping[str, np.ndarray], gsd_m: float, model_gsd_m: float
+    layers: Mapping[str, np.ndarray],
+    gsd_m: float,
+    model_gsd_m: float,
+    *,
+    valid: Mapping[str, np.ndarray | None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """NaN-aware area-average of every (H, W) float32 layer onto the model grid.
+    """NaN-aware area-average of every (H, W) layer onto the model grid (float32).
 
     A model pixel is NaN when fewer than half of the working pixels under it are valid.
+    ``valid`` optionally gives, per layer name, its precomputed validity mask (None = all
+    valid), which skips the ``isfinite`` pass; uint8 layers must come with one (they have no
+    NaN). All-valid layers take one ``cv2.resize`` (INTER_AREA), uint8 ones without a float
+    copy (averages rounded to whole digital numbers, < 0.5 DN).
     """
+    valid = valid or {}
     if abs(model_gsd_m - gsd_m) < 1e-9:
-        return dict(layers)
+        same = {}
+        for k, v in layers.items():
+            same[k] = np.array(v, np.float32)
+            ok = valid.get(k)
+            if ok is not None:
+                same[k][~ok] = np.nan
+        return same
     out: dict[str, np.ndarray] = {}
+    weights: dict[int, np.ndarray] = {}  # one weight resize per distinct validity mask
     for name, a in layers.items():
         rows, cols = model_shape(a.shape, gsd_m, model_gsd_m)
-        valid = np.isfinite(a)
+        ok = valid[name] if name in valid else np.isfinite(a)
         interp = cv2.INTER_AREA if model_gsd_m > gsd_m else cv2.INTER_LINEAR
-        if valid.all():
-            out[name] = cv2.resize(a, (cols, rows), interpolation=interp)
+        if ok is None or ok.all():
+            out[name] = cv2.resize(a, (cols, rows), interpolation=interp).astype(
+                np.float32, copy=False
+            )
             continue
-        filled = np.where(valid, a, 0.0).astype(np.float32)
-        s = cv2.resize(filled, (cols, rows), interpolation=interp)
-        w = cv2.resize(valid.astype(np.float32), (cols, rows), interpolation=interp)
+        ok_u8 = ok.view(np.uint8) if ok.dtype == bool else ok.astype(np.uint8)
+        if a.dtype == np.uint8:
+            # zeroed nodata, averaged in uint8 (rounded to whole DN, like the all-valid path)
+            s = cv2.resize(a * ok_u8, (cols, rows), interpolation=interp).astype(np.float32)
+        else:
+            filled = np.array(a, np.float32)
+            np.copyto(filled, np.float32(0.0), where=~ok)
+            s = cv2.resize(filled, (cols, rows), interpolation=interp)
+        if id(ok) not in weights:
+            # valid fraction in 1/255 steps (uint8 resize: half the cost of float32)
+            w8 = cv2.resize(ok_u8 * np.uint8(255), (cols, rows), interpolation=interp)
+            weights[id(ok)] = w8.astype(np.float32) / np.float32(255.0)
+        w = weights[id(ok)]
         with np.errstate(invalid="ignore", divide="ignore"):
             r = s / w
         r[w < 0.5] = np.nan
-        out[name] = r.astype(np.float32)
+        out[name] = r.astype(np.float32, copy=False)
     return out
 
 

@@ -27,12 +27,21 @@ from affine import Affine
 
 from pipeline.errors import UserInputError
 from pipeline.segmentation.card import ModelCard
-from pipeline.segmentation.channels import MissingChannelError, layers_from_rasters
+from pipeline.segmentation.channels import (
+    MissingChannelError,
+    layers_from_rasters,
+    window_layers,
+)
 from pipeline.segmentation.channels import build_channels as _build
-from pipeline.segmentation.cleanup import clean_mask, label_instances, merge_similar_neighbours
+from pipeline.segmentation.cleanup import (
+    clean_mask,
+    label_instances,
+    merge_building_parts,
+    split_step,
+)
 from pipeline.segmentation.fusion import height_gate, model_grid_gates
 from pipeline.segmentation.ids import building_ids
-from pipeline.segmentation.infer import normalise, predict
+from pipeline.segmentation.infer import LARGE_WINDOW_PX, normalise, predict
 from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.resample import to_model_grid, to_window_grid
 from pipeline.segmentation.session import load_model
@@ -79,33 +88,55 @@ def select_model(
     )
 
 
+#: Clock of the ``profile`` dicts: wall time by default; bench/segment.py sets
+#: ``time.thread_time`` (CPU seconds of the calling thread, robust on a shared machine; a
+#: 1-thread onnxruntime session runs in the calling thread).
+PROFILE_CLOCK = time.perf_counter
+
+
 @contextmanager
 def _timed(profile: dict[str, float] | None, key: str) -> Iterator[None]:
     if profile is None:
         yield
         return
-    t0 = time.perf_counter()
+    clock = PROFILE_CLOCK
+    t0 = clock()
     try:
         yield
     finally:
-        profile[key] = profile.get(key, 0.0) + time.perf_counter() - t0
+        profile[key] = profile.get(key, 0.0) + clock() - t0
 
 
 def _refine_labels(
     labels_m: np.ndarray, prob_w: np.ndarray, threshold: float, shape: tuple[int, int]
 ) -> np.ndarray:
-    """Window-grid labels: model-grid labels, with the boundary band re-thresholded at full res."""
+    """Window-grid labels: model-grid labels, with the boundary band re-thresholded at full res.
+
+    Only the band pixels (model pixels whose 3x3 neighbourhood holds another label, brought to
+    full resolution) are re-thresholded: a building pixel there takes the largest neighbouring
+    label when ``prob_w >= threshold`` (NaN: no), else 0. Nearest-neighbour resizes as before.
+    """
     lab = labels_m.astype(np.float32)
     k = np.ones((3, 3), np.uint8)
     hi, lo = cv2.dilate(lab, k), cv2.erode(lab, k)
     rows, cols = shape
     near = cv2.INTER_NEAREST
-    lab_w = cv2.resize(lab, (cols, rows), interpolation=near)
-    hi_w = cv2.resize(hi, (cols, rows), interpolation=near)
-    band_w = cv2.resize((hi != lo).astype(np.uint8), (cols, rows), interpolation=near).astype(bool)
-    above = np.nan_to_num(prob_w, nan=0.0) >= threshold
-    out = np.where(band_w, np.where(above, hi_w, 0.0), lab_w)
-    return out.astype(np.int32)
+    # float32 labels are exact below 2**24 instances
+    out = cv2.resize(lab, (cols, rows), interpolation=near).astype(np.int32)
+    band = cv2.resize((hi != lo).view(np.uint8), (cols, rows), interpolation=near)
+    idx = np.flatnonzero(band)
+    if idx.size:
+        hi_w = cv2.resize(hi, (cols, rows), interpolation=near).ravel()
+        above = prob_w.ravel()[idx] >= threshold  # NaN compares False
+        out.ravel()[idx] = np.where(above, hi_w[idx], 0.0).astype(np.int32)
+    return out
+
+
+def _dynamic_spatial(session: ort.InferenceSession, card: ModelCard) -> bool:
+    """True when the graph input's height and width are not fixed (any window size runs)."""
+    inputs = session.get_inputs()
+    inp = next((i for i in inputs if i.name == card.input_name), inputs[0])
+    return not any(isinstance(d, int) for d in list(inp.shape)[2:])
 
 
 def segment_window(
@@ -117,6 +148,7 @@ def segment_window(
     params: SegmentParams | None = None,
     card_path: str = "",
     profile: dict[str, float] | None = None,
+    window_px: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Building probability and instance labels of one padded window on the working grid.
 
@@ -125,7 +157,7 @@ def segment_window(
     rasters:
         Arrays of the window (see :mod:`pipeline.segmentation.channels`): ``ortho`` (4, H, W)
         RGBA uint8 (alpha 0 = nodata), ``ndsm`` (H, W) float32 metres (nodata -9999/NaN),
-        optionally ``dsm``. ``ndsm`` is required.
+        optionally ``dsm``. ``ndsm`` is required. Not modified.
     transform:
         Affine of the window in the working CRS (north-up, square pixels, metres).
     card, session:
@@ -134,6 +166,10 @@ def segment_window(
         :class:`SegmentParams`; ``params.fusion`` chooses fused / model / rule.
     profile:
         Optional dict that accumulates seconds per step (bench/segment.py).
+    window_px:
+        Inference window in model pixels. None: :data:`~pipeline.segmentation.infer.
+        LARGE_WINDOW_PX` when the graph takes any spatial size, else the card's
+        ``window_px``; the card's ``window_px`` forces the card's windows and batching.
 
     Returns
     -------
@@ -146,46 +182,55 @@ def segment_window(
     gsd = float(transform.a)
     if abs(abs(transform.e) - gsd) > 1e-9 * max(gsd, 1.0) or transform.b or transform.d:
         raise UserInputError("window transform must be north-up with square pixels")
+    rule = card.kind == "rule" or params.fusion == "rule"
     with _timed(profile, "read_resample"):
-        layers = layers_from_rasters(rasters)
-        if "ndsm" not in layers:
-            raise MissingChannelError("ndsm", list(layers), model=card.source, card=card_path)
-        shape = layers["ndsm"].shape
+        if "ndsm" not in rasters:
+            have = list(layers_from_rasters(rasters))
+            raise MissingChannelError("ndsm", have, model=card.source, card=card_path)
         # only the layers the card's channels and the gates use are resampled
         needed = {"ndsm"} | {s for c in card.channel_names for s in _derived_sources(c)}
         if params.exg_max is not None:
             needed |= {"red", "green", "blue"}
         if "dsm_slope" in card.channel_names:
             needed.add("dsm")
-        m = to_model_grid({k: v for k, v in layers.items() if k in needed}, gsd, card.gsd_m)
-    rule = card.kind == "rule" or params.fusion == "rule"
+        layers, valid = window_layers(rasters, sorted(needed))
+        shape = layers["ndsm"].shape
+        m = to_model_grid(layers, gsd, card.gsd_m, valid=valid)
+        # full-resolution validity: nDSM, plus the imagery the model reads
+        valid_w = valid["ndsm"]
+        if not rule:
+            for name in ("red", "green", "blue"):
+                v = valid.get(name)
+                if name in card.channel_names and v is not None:
+                    valid_w = v if valid_w is None else valid_w & v
     interior = None
-    valid_w = np.isfinite(layers["ndsm"])
     if not rule:
         if session is None:
             raise UserInputError(f"model {card.source} is kind 'onnx' but has no session")
         with _timed(profile, "channels"):
-            stack, valid = _build(
+            stack, valid_m = _build(
                 m, card.channel_names, card.gsd_m, model=card.source, card=card_path
             )
-            x = normalise(stack, valid, card)
+            x = normalise(stack, valid_m, card)
+            del stack
+        if window_px is None:
+            window_px = LARGE_WINDOW_PX if _dynamic_spatial(session, card) else card.window_px
         with _timed(profile, "model"):
             probs = predict(
                 x,
-                valid,
+                valid_m,
                 card,
                 session,
                 batch_windows=params.batch_windows,
                 origin_px=(round(-transform.f / card.gsd_m), round(transform.c / card.gsd_m)),
+                window_px=window_px,
             )
         p = probs[card.building_class].copy()
         if card.edge_class is not None:
             p += probs[card.edge_class]
             if params.split_on_edges:
                 interior = probs[card.building_class] >= params.interior_threshold
-        for name in ("red", "green", "blue"):
-            if name in card.channel_names and name in layers:
-                valid_w &= np.isfinite(layers[name])
+        del probs
     else:
         p = np.ones(m["ndsm"].shape, np.float32)
     with _timed(profile, "fusion_cleanup"):
@@ -209,23 +254,24 @@ def segment_window(
             card.gsd_m,
             interior=interior,
             ndsm=m["ndsm"],
-            step_m=params.split_step_rule_m if rule else params.split_step_m,
+            step_m=split_step(params, m, rule=rule),
             min_area_m2=params.min_area_m2,
         )
-        if interior is not None and params.merge_colour_max is not None:
-            rgb = [m[c] for c in ("red", "green", "blue") if c in m]
-            if len(rgb) == 3:
-                labels_m = merge_similar_neighbours(
-                    labels_m, np.stack(rgb), params.merge_colour_max
-                )
+        if interior is not None:  # split parts of one roof (same material) merge again
+            labels_m = merge_building_parts(labels_m, m, params)
     with _timed(profile, "to_window_grid"):
-        prob_w = to_window_grid(p.astype(np.float32), shape)
+        prob_w = to_window_grid(p.astype(np.float32, copy=False), shape)
+        if prob_w is p:
+            prob_w = prob_w.copy()
         if params.fusion != "model":
-            prob_w = prob_w * height_gate(layers["ndsm"], params)
-        prob_w = np.clip(prob_w, 0.0, 1.0).astype(np.float32)
-        prob_w[~valid_w] = np.nan
+            prob_w *= height_gate(layers["ndsm"], params)
+        # bilinear weights and gates lie in [0, 1]: only float round-off to clip
+        np.clip(prob_w, 0.0, 1.0, out=prob_w)
         labels_w = _refine_labels(labels_m, prob_w, params.threshold, shape)
-        labels_w[~valid_w] = 0
+        if valid_w is not None:
+            invalid = ~valid_w
+            prob_w[invalid] = np.nan
+            labels_w[invalid] = 0
     return prob_w, labels_w
 
 
@@ -268,7 +314,7 @@ def footprints_from_mask(
     labels = np.asarray(mask)
     if labels.dtype == bool:
         _, labels = cv2.connectedComponents(labels.astype(np.uint8), connectivity=8)
-    labels = labels.astype(np.int32)
+    labels = labels.astype(np.int32, copy=False)
     polys, keys = outlines(
         labels,
         transform,
@@ -286,11 +332,14 @@ def footprints_from_mask(
         left, bottom, right, top = core_bounds
         keep &= (rp[:, 0] >= left) & (rp[:, 0] < right) & (rp[:, 1] > bottom) & (rp[:, 1] <= top)
     geoms, keys = geoms[keep], keys[keep]
-    prob = np.nan_to_num(probability, nan=0.0).ravel()
+    # mean probability per instance over its pixels only (buildings cover a fraction)
     flat = labels.ravel()
-    n = int(flat.max()) + 1
-    sums = np.bincount(flat, weights=prob, minlength=n)
-    counts = np.bincount(flat, minlength=n)
+    idx = np.flatnonzero(flat)
+    lab = flat[idx]
+    prob = np.nan_to_num(np.asarray(probability, np.float32).ravel()[idx], nan=0.0)
+    n = int(lab.max()) + 1 if lab.size else 1
+    sums = np.bincount(lab, weights=prob, minlength=n)
+    counts = np.bincount(lab, minlength=n)
     conf = sums[keys] / np.maximum(counts[keys], 1)
     return gpd.GeoDataFrame(
         {

@@ -61,13 +61,44 @@ def providers() -> list[str]:
     return [p for p in ("CUDAExecutionProvider", "CPUExecutionProvider") if p in have]
 
 
+def worker_cores() -> int:
+    """Cores this process should use: its dask worker's threads, else the CPU affinity.
+
+    The local cluster runs one single-threaded worker process per core, so a session (and
+    OpenCV) in a worker takes 1 thread; 2 threads per worker on 2 cores would oversubscribe.
+    """
+    try:
+        from distributed import get_worker
+
+        return max(1, int(get_worker().state.nthreads))
+    except (ImportError, ValueError, AttributeError):
+        pass
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def default_threads() -> int:
+    """Threads for onnxruntime and OpenCV: ``TWIN_ORT_THREADS``, else :func:`worker_cores`."""
+    return int(os.environ.get("TWIN_ORT_THREADS", "0")) or worker_cores()
+
+
 def make_session(onnx_path: Path, *, threads: int | None = None) -> ort.InferenceSession:
-    """An onnxruntime session (graph optimisations on, ``threads`` intra-op threads)."""
+    """An onnxruntime session: all graph optimisations, sequential execution, ``threads``.
+
+    ``threads`` intra-op threads (default ``TWIN_ORT_THREADS``, else :func:`worker_cores`);
+    one thread runs in the calling thread, without spinning thread-pool threads.
+    """
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    n = threads or int(os.environ.get("TWIN_ORT_THREADS", "0")) or (os.cpu_count() or 1)
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    n = threads or default_threads()
     opts.intra_op_num_threads = n
     opts.inter_op_num_threads = 1
+    if n > 1:
+        # spinning pool threads burn a core another worker process may need (shared machine)
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(str(onnx_path), sess_options=opts, providers=providers())
     except Exception as exc:  # onnxruntime raises its own (non-exported) error types

@@ -18,7 +18,7 @@ import rasterio.features
 import shapely
 from affine import Affine
 from scipy import ndimage
-from shapely.geometry import Polygon, shape
+from shapely.geometry import Polygon
 
 
 def polygonise(labels: np.ndarray, transform: Affine) -> tuple[list[Polygon], np.ndarray]:
@@ -36,7 +36,9 @@ def polygonise(labels: np.ndarray, transform: Affine) -> tuple[list[Polygon], np
         t = transform * Affine.translation(sl[1].start, sl[0].start)
         best = None
         for geom, _ in rasterio.features.shapes(sub, mask=sub > 0, connectivity=4, transform=t):
-            poly = shape(geom)
+            # numpy rings take shapely's C path (shape() walks the coordinates in Python)
+            rings = [np.asarray(r, dtype=float) for r in geom["coordinates"]]
+            poly = Polygon(rings[0], rings[1:])
             if best is None or poly.area > best.area:
                 best = poly
         if best is not None:

@@ -14,6 +14,7 @@ CRS; ``id``, ``area_m2``, ``confidence``, ``source``) and their probability core
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -39,6 +40,19 @@ PROBABILITY = "rasters/building_probability.tif"
 COLUMNS = ["id", "area_m2", "confidence", "source", "geometry"]
 
 
+#: Smallest core tile of this stage, metres. Its margin (32 m) is large, so small tiles repeat
+#: much work: a 100 m tile processes 2.7x its core pixels, a 200 m tile 1.7x. Footprints and ids
+#: do not depend on the tiling (one polygon per building, ids from geometry).
+MIN_TILE_M = 200.0
+
+
+def segment_tile_size_m(workflow_tile_m: float) -> float:
+    """Core tile edge of this stage: the workflow's tile times the smallest k reaching
+    :data:`MIN_TILE_M` (so segment tiles are unions of the workflow's tiles)."""
+    k = max(1, math.ceil(MIN_TILE_M / workflow_tile_m - 1e-9))
+    return workflow_tile_m * k
+
+
 def _read(path: str, window: Window, bands: list[int] | None = None) -> np.ndarray:
     with rasterio.open(path) as src:
         return src.read(bands if bands else 1, window=window)
@@ -55,8 +69,13 @@ def segment_tile(
     probability_path: str,
 ) -> dict[str, Any]:
     """Task: footprints owned by one tile (GeoJSON, working CRS) and its probability core."""
-    from pipeline.segmentation import footprints_from_mask, segment_window, select_model
+    import cv2
 
+    from pipeline.segmentation import footprints_from_mask, segment_window, select_model
+    from pipeline.segmentation.session import default_threads
+
+    # one thread per single-threaded worker process: more would oversubscribe the cores
+    cv2.setNumThreads(default_threads())
     wg = WorkingGrid.from_dict(dict(grid))
     stage = SegmentStageParams.model_validate(dict(params))
     lib = stage.library_params()
@@ -157,7 +176,8 @@ class SegmentStage:
         params = stage.model_dump(mode="json")
         rasters = {r: str(ctx.path(r)) for r in ("ortho", "ndsm", "dsm") if r in ctx.artifacts}
         overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
-        tiles = make_tiles(grid, tile_size_m=ctx.workflow.tiling.tile_size_m, overlap_m=overlap)
+        tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m)
+        tiles = make_tiles(grid, tile_size_m=tile_size, overlap_m=overlap)
         feet = {t.id: f"{WORK_DIR}/segment/{t.id}.geojson" for t in tiles}
         probs = {t.id: f"{WORK_DIR}/segment/probability/{t.id}.tif" for t in tiles}
         inputs = tuple(Path(p) for p in rasters.values())

@@ -1,0 +1,96 @@
+"""Instance separation: nDSM-step splits, re-merge by roof material, the fused gates."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.segmentation.cleanup import (
+    label_instances,
+    merge_building_parts,
+    merge_same_material,
+    touching_pairs,
+)
+from pipeline.segmentation.fusion import model_grid_gates
+from pipeline.segmentation.params import SegmentParams
+
+GSD = 0.25
+
+
+def _block(heights: tuple[float, float], colours: tuple[tuple, tuple]) -> dict[str, np.ndarray]:
+    """Two 10 m x 12 m parts side by side (wall-to-wall), 2 m of ground around them."""
+    h, w = 56, 104  # 14 m x 26 m
+    ndsm = np.zeros((h, w), np.float32)
+    rgb = np.full((3, h, w), 90.0, np.float32)
+    for k, (z, c) in enumerate(zip(heights, colours, strict=True)):
+        cs = slice(8 + 44 * k, 52 + 44 * k)
+        ndsm[8:48, cs] = z
+        rgb[:, 8:48, cs] = np.array(c, np.float32)[:, None, None]
+    return {"ndsm": ndsm, "red": rgb[0], "green": rgb[1], "blue": rgb[2]}
+
+
+def _instances(layers: dict[str, np.ndarray], params: SegmentParams) -> np.ndarray:
+    mask = layers["ndsm"] > 2.0
+    lab = label_instances(mask, GSD, interior=mask, ndsm=layers["ndsm"], step_m=params.split_step_m)
+    return merge_building_parts(lab, layers, params)
+
+
+def _n(labels: np.ndarray) -> int:
+    return len(np.unique(labels[labels > 0]))
+
+
+def test_terraced_pair_with_a_step_and_other_roof_is_split() -> None:
+    layers = _block((6.0, 9.0), ((150, 60, 50), (70, 80, 120)))  # red tiles | blue slate
+    lab = _instances(layers, SegmentParams())
+    assert _n(lab) == 2
+    # the split runs along the wall: every pixel of each part has one label
+    assert len(np.unique(lab[8:48, 10:50])) == 1 and len(np.unique(lab[8:48, 54:94])) == 1
+
+
+def test_multi_level_roof_of_one_material_stays_one_building() -> None:
+    # lower level in shadow: darker, same chromaticity (grey-green membrane)
+    layers = _block((6.0, 12.0), ((70, 80, 60), (140, 160, 120)))
+    assert _n(_instances(layers, SegmentParams())) == 1
+
+
+def test_without_step_split_the_pair_stays_merged() -> None:
+    layers = _block((6.0, 9.0), ((150, 60, 50), (70, 80, 120)))
+    assert _n(_instances(layers, SegmentParams(split_step_m=None))) == 1
+
+
+def test_without_imagery_parts_are_not_remerged() -> None:
+    layers = _block((6.0, 12.0), ((70, 80, 60), (140, 160, 120)))
+    lidar = {"ndsm": layers["ndsm"]}
+    assert _n(_instances(lidar, SegmentParams())) == 2
+
+
+def test_merge_same_material_uses_sunlit_pixels() -> None:
+    labels = np.zeros((10, 20), np.int32)
+    labels[:, :10], labels[:, 10:] = 1, 2
+    rgb = np.empty((3, 10, 20), np.float32)
+    rgb[:, :, :10] = np.array([120, 100, 80])[:, None, None]
+    rgb[:, :, 10:] = np.array([180, 150, 120])[:, None, None]  # same chroma, brighter
+    rgb[:, :3, :10] = np.array([30, 30, 60])[:, None, None]  # bluish shadow on part 1
+    assert _n(merge_same_material(labels, rgb, 0.02)) == 1
+    rgb[:, :, 10:] = np.array([120, 150, 180])[:, None, None]  # another material
+    assert _n(merge_same_material(labels, rgb, 0.02)) == 2
+
+
+def test_touching_pairs() -> None:
+    labels = np.array([[1, 1, 2], [3, 0, 2], [3, 3, 0]], np.int32)
+    assert touching_pairs(labels).tolist() == [[1, 2], [1, 3]]
+
+
+def test_fused_mode_keeps_green_roofs_rule_does_not() -> None:
+    h = 40
+    layers = {
+        "ndsm": np.full((h, h), 20.0, np.float32),
+        "red": np.full((h, h), 77.0, np.float32),
+        "green": np.full((h, h), 132.0, np.float32),  # a green roof: excess green 0.35
+        "blue": np.full((h, h), 84.0, np.float32),
+    }
+    params = SegmentParams(roughness_max_m=None)
+    assert model_grid_gates(layers, params, rule=False) is None
+    g = model_grid_gates(layers, params, rule=True)
+    assert g is not None and float(g.max()) < 0.5
+    g = model_grid_gates(layers, params.model_copy(update={"exg_in_fused": True}), rule=False)
+    assert g is not None and float(g.max()) < 0.5

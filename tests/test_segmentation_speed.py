@@ -1,0 +1,174 @@
+"""The fast paths of segmentation give the same results as the plain ones (no timing here;
+bench/segment.py measures speed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline.segmentation import load_model
+from pipeline.segmentation.card import ChannelNorm, ModelCard, Provenance
+from pipeline.segmentation.channels import layers_from_rasters, window_layers
+from pipeline.segmentation.fusion import height_gate
+from pipeline.segmentation.infer import _spans, predict, taper
+from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.resample import to_model_grid
+from pipeline.segmentation.segment import _refine_labels
+from pipeline.segmentation.session import worker_cores
+from pipeline.stages.segment import segment_tile_size_m
+
+
+def _card(**kw) -> ModelCard:
+    base = dict(
+        name="t",
+        version="0",
+        channels=[ChannelNorm(name="ndsm")],
+        gsd_m=0.25,
+        window_px=32,
+        overlap_px=8,
+        classes=["bg", "building"],
+        building_class=1,
+        licence="MIT",
+        provenance=Provenance(data="test"),
+    )
+    base.update(kw)
+    return ModelCard(**base)
+
+
+class _PointwiseSession:
+    """Fully convolutional stand-in: logits from channel 0 pixel by pixel, any window size."""
+
+    def __init__(self) -> None:
+        self.shapes: list[tuple[int, ...]] = []
+
+    def get_inputs(self):  # noqa: ANN201
+        class Input:
+            name = "input"
+            shape = ["n", 1, "h", "w"]
+
+        return [Input()]
+
+    def run(self, _out, feed):  # noqa: ANN001, ANN201
+        x = feed["input"]
+        self.shapes.append(x.shape)
+        return [np.concatenate([-3 * x[:, :1], 3 * x[:, :1]], axis=1)]
+
+
+def test_taper_cross_fades_to_one() -> None:
+    w = taper(100, 16)
+    assert w.min() > 0 and w[16:84].min() == 1.0
+    # two windows overlapping by the ramp: weights sum to 1 over the overlap
+    np.testing.assert_allclose(w[-16:] + w[:16], 1.0, atol=1e-6)
+
+
+@pytest.mark.parametrize("offset", [None, 0, 5, 91, 1000])
+def test_spans_cover_without_redundant_windows(offset: int | None) -> None:
+    for n in (40, 100, 257, 1000):
+        spans = _spans(n, 96, 80, offset)
+        covered = np.zeros(n, bool)
+        for a, b, inwin in spans:
+            assert 0 <= a < b <= n and inwin >= 0 and b - a <= 96 - inwin
+            covered[a:b] = True
+        assert covered.all()
+        starts = [a for a, _, _ in spans]
+        assert starts == sorted(set(starts))
+
+
+@pytest.mark.parametrize("origin", [None, (0, 0), (37, 1003)])
+def test_large_windows_match_card_windows_for_a_pointwise_model(origin) -> None:  # noqa: ANN001
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(1, 150, 170)).astype(np.float32)
+    valid = np.ones((150, 170), bool)
+    valid[:20, :30] = False
+    card = _card()
+    small = predict(x, valid, card, _PointwiseSession(), origin_px=origin)
+    sess = _PointwiseSession()
+    large = predict(x, valid, card, sess, origin_px=origin, window_px=96)
+    assert large.shape == small.shape == (2, 150, 170)
+    # nodata pixels may differ (an all-nodata card window is skipped); the stage masks them
+    np.testing.assert_allclose(large[:, valid], small[:, valid], atol=1e-5)
+    # clipped windows padded to a multiple of 32 only, never to whole windows
+    assert all(s[2] % 32 == 0 and s[3] % 32 == 0 and s[2] <= 96 + 31 for s in sess.shapes)
+    one = _PointwiseSession()
+    predict(x, valid, card, one, window_px=1024)
+    assert one.shapes == [(1, 1, 160, 192)]
+
+
+def test_window_layers_and_masks_match_the_float_path() -> None:
+    rng = np.random.default_rng(0)
+    ortho = rng.integers(0, 256, (4, 50, 60), dtype=np.uint8)
+    ortho[3] = 255
+    ortho[3, :7, :11] = 0
+    ndsm = rng.normal(3, 2, (50, 60)).astype(np.float32)
+    ndsm[20:25, 30:41] = -9999
+    ndsm[0, 59] = np.nan
+    r = {"ortho": ortho, "ndsm": ndsm}
+    ref = to_model_grid(layers_from_rasters(r), 0.1, 0.25)
+    layers, valid = window_layers(r, ["red", "green", "blue", "ndsm"])
+    assert layers["red"].dtype == np.uint8 and valid["red"] is not None
+    got = to_model_grid(layers, 0.1, 0.25, valid=valid)
+    for k in ("red", "green", "blue", "ndsm"):
+        np.testing.assert_array_equal(np.isnan(got[k]), np.isnan(ref[k]))
+        # uint8 averages are rounded to whole numbers: <= 0.5 DN (more at nodata edges)
+        tol = 1.0 if k != "ndsm" else 1e-4
+        np.testing.assert_allclose(got[k], ref[k], atol=tol, equal_nan=True)
+    full = window_layers({"ortho": np.full((4, 10, 10), 9, np.uint8), "ndsm": ndsm[:10, :10]})[1]
+    assert full["red"] is None and full["ndsm"] is None
+    assert r["ndsm"][20, 30] == -9999  # inputs untouched
+
+
+def _refine_reference(labels_m, prob_w, threshold, shape):  # noqa: ANN001, ANN202
+    import cv2
+
+    lab = labels_m.astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    hi, lo = cv2.dilate(lab, k), cv2.erode(lab, k)
+    rows, cols = shape
+    near = cv2.INTER_NEAREST
+    lab_w = cv2.resize(lab, (cols, rows), interpolation=near)
+    hi_w = cv2.resize(hi, (cols, rows), interpolation=near)
+    band_w = cv2.resize((hi != lo).astype(np.uint8), (cols, rows), interpolation=near).astype(bool)
+    above = np.nan_to_num(prob_w, nan=0.0) >= threshold
+    return np.where(band_w, np.where(above, hi_w, 0.0), lab_w).astype(np.int32)
+
+
+def test_refine_labels_equals_the_dense_version() -> None:
+    rng = np.random.default_rng(2)
+    labels_m = np.zeros((40, 48), np.int32)
+    labels_m[5:20, 4:20], labels_m[22:35, 10:40], labels_m[5:15, 25:45] = 1, 2, 3
+    prob = rng.random((100, 120)).astype(np.float32)
+    prob[:5] = np.nan
+    np.testing.assert_array_equal(
+        _refine_labels(labels_m, prob, 0.5, (100, 120)),
+        _refine_reference(labels_m, prob, 0.5, (100, 120)),
+    )
+
+
+def test_height_gate_values_and_nan() -> None:
+    ndsm = np.array([np.nan, -9999, 0, 1.7, 2.0, 2.15, 2.3, 40], np.float32)
+    g = height_gate(ndsm, SegmentParams())
+    np.testing.assert_allclose(g, [0, 0, 0, 0, 0.5, 0.75, 1, 1], atol=1e-6)
+    assert g.dtype == np.float32
+
+
+def test_segment_tiles_are_unions_of_workflow_tiles_of_at_least_200_m() -> None:
+    assert segment_tile_size_m(100.0) == 200.0
+    assert segment_tile_size_m(30.0) == 210.0
+    assert segment_tile_size_m(250.0) == 250.0
+    assert segment_tile_size_m(200.0) == 200.0
+    assert worker_cores() >= 1
+
+
+def test_bundled_model_large_windows_close_to_card_windows() -> None:
+    card, session = load_model()
+    rng = np.random.default_rng(5)
+    x = np.zeros((4, 300, 340), np.float32)
+    x[3] = -0.4  # flat ground
+    x[3, 60:140, 80:200] = 1.2  # a 6 m block
+    x[:3] = rng.normal(0, 0.3, (3, 300, 340))
+    valid = np.ones((300, 340), bool)
+    a = predict(x, valid, card, session, origin_px=(4000, 8000))
+    b = predict(x, valid, card, session, origin_px=(4000, 8000), window_px=1024)
+    assert np.abs(a - b).mean() < 0.01
+    pa, pb = a[1] + a[2] >= 0.5, b[1] + b[2] >= 0.5
+    assert (pa != pb).mean() < 0.005
