@@ -167,6 +167,12 @@ class SegmentStageParams(SegmentParams):
     overlap_m: float = Field(
         32.0, ge=0, description="Tile margin, metres: the largest building's reach plus context."
     )
+    min_tile_m: float = Field(
+        200.0,
+        gt=0,
+        description="Smallest core tile edge of this stage, metres: it runs on the workflow's "
+        "tile times the smallest k reaching this, so the margin is a small share of each tile.",
+    )
 
     def library_params(self) -> SegmentParams:
         return SegmentParams.model_validate(self.model_dump(exclude={"model", "overlap_m"}))

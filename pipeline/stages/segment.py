@@ -40,16 +40,13 @@ PROBABILITY = "rasters/building_probability.tif"
 COLUMNS = ["id", "area_m2", "confidence", "source", "geometry"]
 
 
-#: Smallest core tile of this stage, metres. Its margin (32 m) is large, so small tiles repeat
-#: much work: a 100 m tile processes 2.7x its core pixels, a 200 m tile 1.7x. Footprints and ids
-#: do not depend on the tiling (one polygon per building, ids from geometry).
-MIN_TILE_M = 200.0
-
-
-def segment_tile_size_m(workflow_tile_m: float) -> float:
-    """Core tile edge of this stage: the workflow's tile times the smallest k reaching
-    :data:`MIN_TILE_M` (so segment tiles are unions of the workflow's tiles)."""
-    k = max(1, math.ceil(MIN_TILE_M / workflow_tile_m - 1e-9))
+# The stage's margin (32 m) is large, so small tiles repeat much work: a 100 m tile processes
+# 2.7x its core pixels, a 200 m tile 1.7x. Footprints and ids do not depend on the tiling (one
+# polygon per building, ids from geometry).
+def segment_tile_size_m(workflow_tile_m: float, min_tile_m: float = 200.0) -> float:
+    """Core tile edge of this stage, metres: the workflow's tile times the smallest k reaching
+    ``min_tile_m`` (so segment tiles are unions of the workflow's tiles)."""
+    k = max(1, math.ceil(min_tile_m / workflow_tile_m - 1e-9))
     return workflow_tile_m * k
 
 
@@ -176,7 +173,7 @@ class SegmentStage:
         params = stage.model_dump(mode="json")
         rasters = {r: str(ctx.path(r)) for r in ("ortho", "ndsm", "dsm") if r in ctx.artifacts}
         overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
-        tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m)
+        tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m, stage.min_tile_m)
         tiles = make_tiles(grid, tile_size_m=tile_size, overlap_m=overlap)
         feet = {t.id: f"{WORK_DIR}/segment/{t.id}.geojson" for t in tiles}
         probs = {t.id: f"{WORK_DIR}/segment/probability/{t.id}.tif" for t in tiles}
