@@ -20,7 +20,7 @@ from shapely.geometry import Polygon, box, shape
 
 from pipeline.ar.frames import GeoidGrid
 from pipeline.export import ExportParams, GeoidRequiredError, TwinIndex, export_twin
-from pipeline.export.glb import read_glb
+from pipeline.io.gltf import read_glb
 from pipeline.sample import generate_sample
 
 CRS = "EPSG:5186"

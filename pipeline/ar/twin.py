@@ -415,28 +415,16 @@ def _read_buildings(path: Path) -> TwinBuildings:
 
 
 def _read_tile(twin_dir: Path, meta: dict, buildings: TwinBuildings) -> TwinTile:
-    import pygltflib
+    from pipeline.io.gltf import read_glb
 
     path = twin_dir / meta["glb"]["path"]
     try:
         transform = np.asarray(meta["origin"]["transform"], float).reshape(4, 4).T
-        gltf = pygltflib.GLTF2().load_binary(str(path))
-        if gltf is None:
-            raise ValueError("not a GLB")
-        blob = gltf.binary_blob()
-        prim = gltf.meshes[0].primitives[0]
-
-        def acc(i: int, dtype: type, width: int) -> NDArray:
-            a = gltf.accessors[i]
-            v = gltf.bufferViews[a.bufferView]
-            off = (v.byteOffset or 0) + (a.byteOffset or 0)
-            arr = np.frombuffer(blob, dtype=dtype, count=a.count * width, offset=off)
-            return arr.reshape(a.count, width)
-
-        gl = acc(prim.attributes.POSITION, np.float32, 3).astype(np.float64)
-        fid = acc(prim.attributes._FEATURE_ID_0, np.float32, 1)[:, 0].astype(np.int64)
-        tris = acc(prim.indices, np.uint32, 1).reshape(-1, 3).astype(np.int64)
-        table_ids = _property_ids(gltf, blob)
+        gltf, arrays = read_glb(path)
+        gl = arrays["POSITION"].astype(np.float64)
+        fid = arrays["_FEATURE_ID_0"].astype(np.int64)
+        tris = arrays["indices"].astype(np.int64)
+        table_ids = _property_ids(gltf, gltf.binary_blob())
     except FileNotFoundError as exc:
         raise InputIOError("tile GLB missing", path=path) from exc
     except (

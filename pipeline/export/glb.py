@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 import pygltflib as g
-from numpy.typing import NDArray
 
 from pipeline.export.enu import TileFrame, gltf_from_enu
 from pipeline.export.mesh import TileMesh
@@ -196,26 +195,3 @@ def glb_bytes(
 def write_glb(path: Path, data: bytes) -> None:
     """Write GLB bytes atomically."""
     write_bytes_atomic(path, data)
-
-
-def read_glb(path: Path) -> tuple[g.GLTF2, dict[str, NDArray]]:
-    """Read a GLB written here: the glTF and its POSITION, NORMAL, _FEATURE_ID_0, indices."""
-    gltf = g.GLTF2().load_binary(str(path))
-    blob = gltf.binary_blob()
-    prim = gltf.meshes[0].primitives[0]
-
-    def acc(i: int, dtype: type, width: int) -> NDArray:
-        a = gltf.accessors[i]
-        v = gltf.bufferViews[a.bufferView]
-        off = (v.byteOffset or 0) + (a.byteOffset or 0)
-        return np.frombuffer(blob, dtype=dtype, count=a.count * width, offset=off).reshape(
-            a.count, width
-        )
-
-    out = {
-        "POSITION": acc(prim.attributes.POSITION, np.float32, 3),
-        "NORMAL": acc(prim.attributes.NORMAL, np.float32, 3),
-        "_FEATURE_ID_0": acc(prim.attributes._FEATURE_ID_0, np.float32, 1)[:, 0],
-        "indices": acc(prim.indices, np.uint32, 1).reshape(-1, 3),
-    }
-    return gltf, out
