@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import shapely
 from affine import Affine
+from model_cards import card as _card
 from shapely.geometry import Polygon, box
 
-from pipeline.segmentation.card import ChannelNorm, ModelCard, Provenance
 from pipeline.segmentation.channels import (
     MissingChannelError,
     build_channels,
@@ -25,23 +25,6 @@ from pipeline.segmentation.infer import hann_weight, predict, window_starts
 from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.resample import to_model_grid, to_window_grid
 from pipeline.segmentation.vectorise import dominant_orientation, outlines, regularise
-
-
-def _card(**kw) -> ModelCard:
-    base = dict(
-        name="t",
-        version="0",
-        channels=[ChannelNorm(name="ndsm")],
-        gsd_m=0.25,
-        window_px=32,
-        overlap_px=8,
-        classes=["bg", "building"],
-        building_class=1,
-        licence="MIT",
-        provenance=Provenance(data="test"),
-    )
-    base.update(kw)
-    return ModelCard(**base)
 
 
 def test_layers_and_channels() -> None:

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from model_cards import card as _card
 
 from pipeline.segmentation import load_model
-from pipeline.segmentation.card import ChannelNorm, ModelCard, Provenance
 from pipeline.segmentation.channels import layers_from_rasters, window_layers
 from pipeline.segmentation.fusion import height_gate
 from pipeline.segmentation.infer import _spans, predict, taper
@@ -16,23 +16,6 @@ from pipeline.segmentation.resample import to_model_grid
 from pipeline.segmentation.segment import _refine_labels
 from pipeline.segmentation.session import worker_cores
 from pipeline.stages.segment import segment_tile_size_m
-
-
-def _card(**kw) -> ModelCard:
-    base = dict(
-        name="t",
-        version="0",
-        channels=[ChannelNorm(name="ndsm")],
-        gsd_m=0.25,
-        window_px=32,
-        overlap_px=8,
-        classes=["bg", "building"],
-        building_class=1,
-        licence="MIT",
-        provenance=Provenance(data="test"),
-    )
-    base.update(kw)
-    return ModelCard(**base)
 
 
 class _PointwiseSession:
