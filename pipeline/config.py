@@ -175,7 +175,8 @@ class SegmentStageParams(SegmentParams):
     )
 
     def library_params(self) -> SegmentParams:
-        return SegmentParams.model_validate(self.model_dump(exclude={"model", "overlap_m"}))
+        own = set(type(self).model_fields) - set(SegmentParams.model_fields)
+        return SegmentParams.model_validate(self.model_dump(exclude=own))
 
 
 class StagesConfig(StrictModel):
