@@ -3,8 +3,8 @@
 Each subcommand sets ``func(args) -> int`` (exit code) with ``set_defaults``. Unreadable or
 invalid input raises :class:`pipeline.errors.UserInputError` (the main CLI maps it to exit 2).
 
-``twin ar correct OBSERVATION``: JSON result on standard output; exit 0 when corrected, 1 when
-the estimator refused (the JSON says why).
+``twin ar correct OBSERVATION [--twin OUT]``: JSON result on standard output; exit 0 when
+corrected, 1 when the estimator refused (the JSON says why).
 
 ``twin ar validate REGISTRATIONS [--twin OUT]``: JSON report on standard output or ``--report
 PATH``; exit 0 when no object fails, 1 when any fails (twin checks skipped without ``--twin``).
@@ -23,7 +23,7 @@ from pathlib import Path
 from pipeline.ar.correct import correct_observation
 from pipeline.ar.estimators import METHODS
 from pipeline.ar.models import Observation, Registrations, load_json_model
-from pipeline.ar.validate import validate_registrations
+from pipeline.ar.validate import finite, validate_registrations
 from pipeline.io.atomic import write_json_atomic
 
 
@@ -50,10 +50,12 @@ def register(
     c = sub.add_parser(
         "correct",
         help="correct a camera's GPS position (and heading) from 2D-3D correspondences",
-        description="Correct a camera's GPS/compass pose from 2D-3D correspondences; JSON to "
-        "standard output (exit 0 corrected, 1 refused, 2 unreadable input).",
+        description="Correct a camera's GPS/compass pose from 2D-3D correspondences, or from a "
+        "building mask aligned to the twin (--twin); JSON to standard output (exit 0 corrected, "
+        "1 refused, 2 unreadable input).",
         epilog="examples:\n  twin ar correct observation.json\n"
-        "  twin ar correct observation.json --method pnp --geoid /usr/share/proj/egm96_15.gtx",
+        "  twin ar correct observation.json --method pnp --geoid /usr/share/proj/egm96_15.gtx\n"
+        "  twin ar correct frame-with-mask.json --twin out",
         formatter_class=fmt,
         parents=list(parents),
     )
@@ -64,6 +66,12 @@ def register(
         type=Path,
         default=None,
         help="PROJ geoid grid for orthometric heights (e.g. /usr/share/proj/egm96_15.gtx)",
+    )
+    c.add_argument(
+        "--twin",
+        type=Path,
+        default=None,
+        help="pipeline OUT folder (or its twin/ folder); required for building_mask observations",
     )
     c.set_defaults(func=run_correct)
     v = sub.add_parser(
@@ -132,7 +140,7 @@ def _load_registrations(args: argparse.Namespace) -> tuple[Registrations, object
 
 
 def _emit(args: argparse.Namespace, report: dict) -> None:
-    report = _finite(report)
+    report = finite(report)
     if args.report is not None:
         write_json_atomic(args.report, report)
     else:
@@ -162,23 +170,21 @@ def run_correct(args: argparse.Namespace) -> int:
     """Handler of ``twin ar correct``; returns the exit code."""
     obs = load_json_model(args.observation, Observation)
     assert isinstance(obs, Observation)
+    twin = None
+    if args.twin is not None:
+        from pipeline.ar.twin import Twin
+
+        twin = Twin.open(args.twin)
     result = correct_observation(
-        obs, args.method, geoid=args.geoid, base_dir=Path(args.observation).resolve().parent
+        obs,
+        args.method,
+        geoid=args.geoid,
+        base_dir=Path(args.observation).resolve().parent,
+        twin=twin,
     )
-    json.dump(_finite(result), sys.stdout, indent=2, allow_nan=False, default=_json_default)
+    json.dump(finite(result), sys.stdout, indent=2, allow_nan=False, default=_json_default)
     sys.stdout.write("\n")
     return 0 if result.get("status") == "ok" else 1
-
-
-def _finite(o: object) -> object:
-    """NaN/inf -> None, so the output is strict JSON."""
-    if isinstance(o, float):
-        return o if o == o and abs(o) != float("inf") else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, list | tuple):
-        return [_finite(v) for v in o]
-    return o
 
 
 def _json_default(o: object) -> object:

@@ -98,15 +98,21 @@ class CameraHeight(_Strict):
 class Observation(_Strict):
     """One camera frame to correct: intrinsics, sensor pose, and 2D-3D correspondences.
 
-    Exactly one of ``correspondences`` and ``building_mask`` (a PNG, building = non-zero;
-    matching against the twin is not implemented yet).
+    Exactly one of ``correspondences`` and ``building_mask``: a PNG (or any 8/16-bit image
+    OpenCV reads), building = non-zero, ``camera.width`` x ``camera.height`` pixels, path
+    relative to the Observation file; it is matched against the twin (``--twin OUT``) by
+    silhouette alignment (:mod:`pipeline.ar.silhouette`).
     """
 
     camera: Camera
     gps: Gps
     orientation: OrientationMatrix | OrientationYPR
     correspondences: list[Correspondence] | None = None
-    building_mask: str | None = None
+    building_mask: str | None = Field(
+        default=None,
+        description="building segmentation mask of the frame (PNG, building = non-zero, camera "
+        "width x height px), path relative to this file; needs the twin (--twin OUT)",
+    )
     pixel_sigma_px: Positive = 1.0
     camera_height: CameraHeight | None = None
     geoid_grid: str | None = Field(
