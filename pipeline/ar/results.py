@@ -27,6 +27,10 @@ Refusal = Literal[
     "invalid pixels",
     "poor fit",
     "sensor rotation too uncertain",
+    # building-mask alignment (pipeline.ar.silhouette)
+    "empty mask",
+    "no overlap with the twin",
+    "alignment did not converge",
 ]
 
 

@@ -38,6 +38,7 @@ give two rows). Corners are true fixed points (``kind == "corner"``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -57,7 +58,7 @@ from pipeline.ar.masks import (
     signed_distance,
 )
 from pipeline.ar.render import RayScene, Rendering, refine_edges, render
-from pipeline.ar.results import DOF_OF, PoseEstimate, PoseProblem, refused
+from pipeline.ar.results import DOF_OF, PoseEstimate, PoseProblem, Refusal, refused
 
 MIN_MATCHES = 6
 # Below this IoU at the best coarse pose the mask is not of the twin's buildings (a right
@@ -118,7 +119,9 @@ class SilhouetteMatch:
         }
 
 
-def _refusal(method: str, reason: str, detail: str, notes: list[str], **kw) -> SilhouetteMatch:
+def _refusal(
+    method: str, reason: Refusal, detail: str, notes: list[str], **kw: Any
+) -> SilhouetteMatch:
     est = PoseEstimate(method=method, refusal=reason, detail=detail, notes=list(notes))
     return SilhouetteMatch(estimate=est, notes=list(notes), **kw)
 
