@@ -14,8 +14,13 @@ Search (ENU metres in the twin's frame, see :mod:`pipeline.ar.twin_checks`):
    each improvement (smallest displacement that still passes), so the move is within
    ~0.05 m of the least needed.
 
+4. Other registered objects are obstacles: a candidate must not share volume with any of
+   their boxes. Objects are placed in file order, each against the others' positions as
+   proposed so far (a moved object's new box replaces its old one), so a failing ``overlap``
+   is fixed by moving the later of the two failing objects.
+
 Objects whose failure is not positional (coordinates, units, three-point fit) are reported
-as ``not_movable``; overlaps with other registered objects are not considered here.
+as ``not_movable``.
 """
 
 from __future__ import annotations
@@ -46,7 +51,7 @@ from pipeline.errors import UserInputError
 RING_STEP_M = 0.25
 FINE_STEP_M = 0.05
 RADIUS_M = 20.0
-_POSITIONAL = {"coverage", "base", "buildings"}
+_POSITIONAL = {"coverage", "base", "buildings", "overlap"}
 
 
 def _rings(radius_m: float, step: float) -> list[NDArray[np.float64]]:
@@ -100,15 +105,31 @@ def _screen(ctx: TwinContext, kind: str, box: ObjectBox, deltas: NDArray) -> NDA
     return ok
 
 
-def _passes(ctx: TwinContext, kind: str, box: ObjectBox) -> tuple[bool, list[Check]]:
+def _free(box: ObjectBox, others: list[ObjectBox]) -> bool:
+    return all(box.overlap_m3(o) <= 0.0 for o in others)
+
+
+def _passes(
+    ctx: TwinContext, kind: str, box: ObjectBox, others: list[ObjectBox]
+) -> tuple[bool, list[Check]]:
+    if not _free(box, others):
+        return False, []
     checks = ctx.box_checks(kind, box)
     return not any(c.status == "fail" for c in checks), checks
 
 
 def find_position(
-    ctx: TwinContext, kind: str, box: ObjectBox, radius_m: float = RADIUS_M
+    ctx: TwinContext,
+    kind: str,
+    box: ObjectBox,
+    radius_m: float = RADIUS_M,
+    others: list[ObjectBox] | None = None,
 ) -> tuple[NDArray[np.float64] | None, list[Check]]:
-    """Smallest ENU displacement (m, 3) that makes ``box`` pass, or None within the radius."""
+    """Smallest ENU displacement (m, 3) that makes ``box`` pass, or None within the radius.
+
+    ``others``: boxes of the other registered objects, which the moved box must not overlap.
+    """
+    others = others or []
     step = RING_STEP_M
     best = None
     for ring in _rings(radius_m, step):
@@ -116,7 +137,7 @@ def find_position(
         deltas = np.column_stack([ring, z - box.base[2]])
         ok = _screen(ctx, kind, box, deltas)
         for i in np.flatnonzero(ok)[np.argsort(np.linalg.norm(deltas[ok], axis=1))]:
-            passed, checks = _passes(ctx, kind, box.moved(deltas[i]))
+            passed, checks = _passes(ctx, kind, box.moved(deltas[i]), others)
             if passed:
                 best = (deltas[i], checks)
                 break
@@ -138,7 +159,7 @@ def find_position(
         ok = _screen(ctx, kind, box, deltas) & (norms < np.linalg.norm(best[0]) - 1e-6)
         better = None
         for i in np.flatnonzero(ok)[np.argsort(norms[ok])]:
-            passed, checks = _passes(ctx, kind, box.moved(deltas[i]))
+            passed, checks = _passes(ctx, kind, box.moved(deltas[i]), others)
             if passed:
                 better = (deltas[i], checks)
                 break
@@ -164,6 +185,7 @@ def place_registrations(
     """
     report = validate_registrations(reg, twin, geoid_grid=geoid_grid)
     ctx = TwinContext.build(twin, geoid_grid or reg.geoid_grid)
+    boxes = _boxes(ctx, reg)  # current boxes; a moved object's box is replaced
     out = []
     for obj, rep in zip(reg.objects, report["objects"], strict=True):
         entry: dict[str, Any] = {"id": obj.id, "status": rep["status"]}
@@ -188,17 +210,42 @@ def place_registrations(
         if not np.isfinite(box.base).all():
             out.append({**entry, "result": "not_found", "reason": "no height outside the DTM"})
             continue
-        delta, checks = find_position(ctx, obj.kind, box, radius_m)
+        others = [b for oid, b in boxes.items() if oid != obj.id]
+        if failing == {"overlap"} and _free(box, others):
+            why = "its overlap is resolved by the other objects' proposed positions"
+            out.append({**entry, "result": "unchanged", "reason": why})
+            continue
+        delta, checks = find_position(ctx, obj.kind, box, radius_m, others)
         if delta is None:
             why = f"no passing position within {radius_m:g} m"
             out.append({**entry, "result": "not_found", "reason": why})
             continue
+        boxes[obj.id] = box.moved(delta)
         out.append({**entry, **_moved(ctx, obj, box, delta, checks)})
     counts = {
         k: sum(o["result"] == k for o in out)
         for k in ("unchanged", "moved", "not_found", "not_movable")
     }
     return {"objects": out, "summary": counts, "search_radius_m": radius_m}
+
+
+def _boxes(ctx: TwinContext, reg: Registrations) -> dict[str, ObjectBox]:
+    """ENU boxes of the objects that have a usable position (the obstacles for placement)."""
+    boxes = {}
+    for obj in reg.objects:
+        if check_coordinates(obj).status == "fail":
+            continue
+        fit = check_three_point(obj)[1]
+        base = _base(obj, fit)
+        if base is None:
+            continue
+        try:
+            box = ctx.object_box(obj, base, fit)
+        except UserInputError:
+            continue
+        if np.isfinite(box.base).all():
+            boxes[obj.id] = box
+    return boxes
 
 
 def _moved(ctx: TwinContext, obj, box: ObjectBox, delta: NDArray, checks: list[Check]) -> dict:

@@ -146,6 +146,22 @@ class ObjectBox:
         c = np.array([[0, 0], [-w, -d], [w, -d], [w, d], [-w, d]], float)
         return self.base + c @ self.axes[:, :2].T
 
+    def overlap_m3(self, other: ObjectBox) -> float:
+        """Volume (m^3) shared with ``other``: footprint intersection x vertical overlap.
+
+        Treats both boxes as upright (their footprints in the horizontal plane), as the
+        registration overlap check does; tilted three-point objects are approximated.
+        """
+        import cv2
+
+        a = self.footprint()[1:, :2].astype(np.float32)
+        b = other.footprint()[1:, :2].astype(np.float32)
+        area, _ = cv2.intersectConvexConvex(a, b)
+        dz = min(self.base[2] + self.size[2], other.base[2] + other.size[2]) - max(
+            self.base[2], other.base[2]
+        )
+        return float(area) * max(float(dz), 0.0)
+
     def contains_depth(self, points: ArrayLike) -> NDArray[np.float64]:
         """Depth (m) of ``points`` inside the box (distance to its nearest face); <= 0 outside."""
         local = (np.asarray(points, float) - self.base) @ self.axes

@@ -100,3 +100,22 @@ def test_place_cli(out, tmp_path, capsys):
     args = parser.parse_args(["ar", "place", str(path), "--twin", str(out), "--radius", "0.5"])
     assert args.func(args) == 1
     assert np.isclose(json.loads(capsys.readouterr().out)["search_radius_m"], 0.5)
+
+
+def test_overlapping_objects_the_first_moves_clear_of_the_second(twin):
+    # Two 2 m cubes on open ground, centres 0.5 m apart (east): both fail `overlap`. The first
+    # moves the least that frees it (1.5 m west, not 2 m north or south); the second is then
+    # clear where it stands.
+    a, b = obj("a", 30.0, 30.0), obj("b", 30.5, 30.0)
+    before = validate_registrations(Registrations.model_validate({"objects": [a, b]}), twin)
+    assert [o["status"] for o in before["objects"]] == ["fail", "fail"]
+    res, rep = _place(twin, [a, b])
+    assert res["a"]["result"] == "moved" and res["b"]["result"] == "unchanged", res
+    assert 1.45 <= res["a"]["horizontal_m"] <= 1.6
+    east, north, _ = res["a"]["moved_enu_m"]
+    assert east < -1.4 and abs(north) < 0.3
+    moved = json.loads(json.dumps(a))
+    p = res["a"]["proposed"]
+    moved["position"] = {k: p[k] for k in ("lat", "lon", "h", "height_ref")}
+    after = validate_registrations(Registrations.model_validate({"objects": [moved, b]}), twin)
+    assert [o["status"] for o in after["objects"]] == ["pass", "pass"], after
