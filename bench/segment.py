@@ -20,8 +20,9 @@ Variants: ``fp32`` / ``int8`` (bundled U-Net, fused, large clipped windows), ``f
 ``int8-w384`` (384 px windows), ``rule`` (the nDSM rule, no model), ``window256`` (the card's
 256 px windows batched 8, worker processes: isolates the window effect), ``legacy`` (card
 windows, one process with 2 onnxruntime threads: the stage's old set-up), ``stage-io`` (the
-stage's own ``segment_tile`` task: COG window reads, GeoJSON + GeoTIFF writes, then its merge
-and probability-COG tasks in the main process). Only ``stage-io`` includes I/O.
+stage's own ``segment_tile`` task: COG window reads, GeoJSON + uint8 probability GeoTIFF and
+overview-pyramid writes, then its merge and probability-COG tasks in the main process, serially
+as in the stage). Only ``stage-io`` includes I/O.
 """
 
 from __future__ import annotations
@@ -131,6 +132,7 @@ def _stage_tile(i: int) -> dict[str, Any]:
     from pipeline.stages.segment import segment_tile
 
     tile, out = _SURVEY["tiles"][i], _SURVEY["stage_dir"]
+    levels = _SURVEY["stage_levels"]
     c0, t0 = time.process_time(), time.perf_counter()
     res = segment_tile(
         rasters=_SURVEY["stage_rasters"],
@@ -140,6 +142,7 @@ def _stage_tile(i: int) -> dict[str, Any]:
         params=_SURVEY["stage_params"],
         footprints_path=str(out / f"{i}.geojson"),
         probability_path=str(out / f"{i}.tif"),
+        overview_paths=[str(out / f"{i}.ovr{k}.tif") for k in range(1, levels + 1)],
     )
     return {
         "profile": {"segment_tile": time.perf_counter() - t0},
@@ -153,9 +156,9 @@ def _stage_tile(i: int) -> dict[str, Any]:
 def _stage_merge(n_tiles: int) -> dict[str, float]:
     """The stage's merge and probability-COG tasks (main process), wall seconds."""
     from pipeline.grid import window_tuple
-    from pipeline.stages.segment import probability_cog, segment_merge
+    from pipeline.stages.segment import probability_cog, pyramid_windows, segment_merge
 
-    out, tiles = _SURVEY["stage_dir"], _SURVEY["tiles"]
+    out, tiles, levels = _SURVEY["stage_dir"], _SURVEY["tiles"], _SURVEY["stage_levels"]
     t0 = time.perf_counter()
     segment_merge(
         tiles=[str(out / f"{i}.geojson") for i in range(n_tiles)],
@@ -167,6 +170,14 @@ def _stage_merge(n_tiles: int) -> dict[str, float]:
         chunks=[(str(out / f"{i}.tif"), window_tuple(tiles[i].core)) for i in range(n_tiles)],
         grid=_SURVEY["grid"].to_dict(),
         out_path=str(out / "building_probability.tif"),
+        overview_chunks=[
+            [
+                (str(out / f"{i}.ovr{k + 1}.tif"), pyramid_windows(window_tuple(t.core), levels)[k])
+                for i, t in enumerate(tiles[:n_tiles])
+            ]
+            for k in range(levels)
+        ]
+        or None,
     )
     return {"merge": t1 - t0, "probability_cog": time.perf_counter() - t1}
 
@@ -239,7 +250,9 @@ def _prepare_stage(folder: Path, rasters: dict, transform: Affine, crs: str) -> 
     import tempfile
 
     from pipeline.config import SegmentStageParams
+    from pipeline.grid import window_tuple
     from pipeline.io.cog import write_geotiff
+    from pipeline.stages.segment import pyramid_levels
 
     ndsm = folder / "ndsm.tif"
     if not ndsm.exists():
@@ -250,6 +263,8 @@ def _prepare_stage(folder: Path, rasters: dict, transform: Affine, crs: str) -> 
         "dsm": str(folder / "dsm.tif"),
     }
     _SURVEY["stage_params"] = SegmentStageParams().model_dump(mode="json")
+    cores = [window_tuple(t.core) for t in _SURVEY["tiles"]]
+    _SURVEY["stage_levels"] = pyramid_levels(_SURVEY["grid"], cores)  # as the stage plans it
     _SURVEY["stage_dir"] = Path(tempfile.mkdtemp(prefix="twin-bench-segment-stage-"))
 
 

@@ -15,7 +15,14 @@ from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.resample import to_model_grid
 from pipeline.segmentation.segment import _refine_labels
 from pipeline.segmentation.session import worker_cores
-from pipeline.stages.segment import segment_tile_size_m
+from pipeline.stages.segment import (
+    PROBABILITY_LEVELS,
+    PROBABILITY_NODATA,
+    PROBABILITY_SCALE,
+    halve_probability,
+    quantise_probability,
+    segment_tile_size_m,
+)
 
 
 class _PointwiseSession:
@@ -155,3 +162,105 @@ def test_bundled_model_large_windows_close_to_card_windows() -> None:
     assert np.abs(a - b).mean() < 0.01
     pa, pb = a[1] + a[2] >= 0.5, b[1] + b[2] >= 0.5
     assert (pa != pb).mean() < 0.005
+
+
+def test_quantise_probability_uint8_scale_and_nodata() -> None:
+    p = np.array([0.0, 1.0, 0.5, 1 / 508 - 1e-6, 1 / 508 + 1e-6, np.nan, -0.1, 1.2], np.float32)
+    q = quantise_probability(p)
+    assert q.dtype == np.uint8
+    assert q.tolist() == [0, 254, 127, 0, 1, PROBABILITY_NODATA, 0, 254]
+    grid = np.linspace(0, 1, 10001, dtype=np.float32)
+    err = np.abs(quantise_probability(grid) * PROBABILITY_SCALE - grid)
+    assert err.max() <= 0.5 / PROBABILITY_LEVELS + 1e-6
+
+
+def test_probability_cog_is_uint8_with_gdal_scale(tmp_path) -> None:  # noqa: ANN001
+    import rasterio
+    from affine import Affine
+
+    from pipeline.grid import WorkingGrid
+    from pipeline.io.cog import write_geotiff
+    from pipeline.stages.segment import probability_cog
+
+    crs = rasterio.crs.CRS.from_epsg(32631).to_wkt()
+    t = Affine(0.1, 0, 500000.0, 0, -0.1, 5000000.0)
+    grid = WorkingGrid(crs=crs, transform=t, width=700, height=600)
+    rng = np.random.default_rng(0)
+    prob = rng.random((600, 700), dtype=np.float32)
+    prob[:10, :10] = np.nan
+    chunks = []
+    for k, (col, w) in enumerate(((0, 400), (400, 300))):
+        path = tmp_path / f"{k}.tif"
+        write_geotiff(
+            path,
+            quantise_probability(prob[:, col : col + w])[None],
+            crs_wkt=crs,
+            transform=t * Affine.translation(col, 0),
+            nodata=PROBABILITY_NODATA,
+        )
+        chunks.append((str(path), (col, 0, w, 600)))
+    out = tmp_path / "building_probability.tif"
+    probability_cog(chunks=chunks, grid=grid.to_dict(), out_path=str(out))
+    with rasterio.open(out) as src:
+        assert src.dtypes[0] == "uint8" and src.nodata == PROBABILITY_NODATA
+        assert src.scales == (PROBABILITY_SCALE,) and src.offsets == (0.0,)
+        assert src.tags(ns="IMAGE_STRUCTURE")["LAYOUT"] == "COG"
+        assert src.overviews(1) == [2]
+        stored = src.read(1)
+    assert (stored[:10, :10] == PROBABILITY_NODATA).all()
+    valid = stored != PROBABILITY_NODATA
+    assert valid.sum() == 600 * 700 - 100
+    back = stored[valid] * src.scales[0] + src.offsets[0]
+    assert np.abs(back - prob[valid]).max() <= 0.5 / PROBABILITY_LEVELS + 1e-6
+    assert not list(tmp_path.glob("*.aux.xml"))  # scale lives in the COG, not a sidecar
+
+
+@pytest.mark.parametrize("shape", [(64, 64), (7, 9), (1, 1), (3, 2), (101, 34)])
+def test_halve_probability_equals_the_overview_builder(shape) -> None:  # noqa: ANN001
+    from pipeline.io.overviews import downsample2
+
+    rng = np.random.default_rng(sum(shape))
+    level = rng.integers(0, 255, (1, *shape), dtype=np.uint8)
+    level[rng.random(level.shape) < 0.3] = PROBABILITY_NODATA
+    level[..., :2, :2] = PROBABILITY_NODATA  # an all-nodata 2x2 block
+    expected = downsample2(level, nodata=PROBABILITY_NODATA, alpha=False, resample="average")
+    np.testing.assert_array_equal(halve_probability(level), expected)
+
+
+def test_probability_pyramids_from_tiles_give_the_same_cog(tmp_path) -> None:  # noqa: ANN001
+    import rasterio
+    from affine import Affine
+
+    from pipeline.grid import WorkingGrid, make_tiles, window_tuple
+    from pipeline.io.cog import write_geotiff
+    from pipeline.stages.segment import probability_cog, pyramid_levels, pyramid_windows
+
+    crs = rasterio.crs.CRS.from_epsg(32631).to_wkt()
+    t = Affine(0.1, 0, 500000.0, 0, -0.1, 5000000.0)
+    grid = WorkingGrid(crs=crs, transform=t, width=1100, height=1037)
+    tiles = make_tiles(grid, tile_size_m=40.0, overlap_m=3.0)  # 400 px cores, odd edges
+    cores = [window_tuple(tile.core) for tile in tiles]
+    levels = pyramid_levels(grid, cores)
+    assert levels == 2
+    assert pyramid_levels(grid, [(0, 0, 10, 10), (10, 0, 10, 10)]) == 0  # 10 % 4 != 0
+    prob = np.random.default_rng(1).random((1037, 1100), dtype=np.float32)
+    prob[500:700, 300:900] = np.nan
+    chunks, pyramids = [], [[] for _ in range(levels)]
+    for k, (col, row, w, h) in enumerate(cores):
+        level = quantise_probability(prob[row : row + h, col : col + w])[None]
+        for lv, win in enumerate([(col, row, w, h), *pyramid_windows(cores[k], levels)]):
+            if lv:
+                level = halve_probability(level)
+            path = tmp_path / f"{k}.{lv}.tif"
+            assert level.shape[1:] == (win[3], win[2])
+            write_geotiff(path, level, crs_wkt=crs, transform=t, nodata=PROBABILITY_NODATA)
+            (chunks if lv == 0 else pyramids[lv - 1]).append((str(path), win))
+    built = tmp_path / "built.tif"
+    given = tmp_path / "given.tif"
+    probability_cog(chunks=chunks, grid=grid.to_dict(), out_path=str(built))
+    probability_cog(
+        chunks=chunks, grid=grid.to_dict(), out_path=str(given), overview_chunks=pyramids
+    )
+    with rasterio.open(given) as src:
+        assert src.overviews(1) == [2, 4]
+    assert built.read_bytes() == given.read_bytes()

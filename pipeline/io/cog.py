@@ -69,6 +69,8 @@ def _vrt_xml(
     nodata: float | None,
     alpha: bool,
     overviews: Sequence[Path] = (),
+    scale: float | None = None,
+    offset: float | None = None,
 ) -> str:
     gt = (transform.c, transform.a, transform.b, transform.f, transform.d, transform.e)
     parts = [
@@ -82,6 +84,11 @@ def _vrt_xml(
         if nodata is not None:
             parts.append(f"<NoDataValue>{nodata!r}</NoDataValue>")
         parts.append(f"<ColorInterp>{interps[b - 1]}</ColorInterp>")
+        # band scale/offset (physical = stored * scale + offset); the COG driver copies them
+        if offset is not None:
+            parts.append(f"<Offset>{float(offset)!r}</Offset>")
+        if scale is not None:
+            parts.append(f"<Scale>{float(scale)!r}</Scale>")
         for path, (col, row, w, h) in chunks:
             parts.append(
                 "<SimpleSource>"
@@ -115,6 +122,9 @@ def mosaic_to_cog(
     resample: Resample = "average",
     compression: str = "deflate",
     blocksize: int = 512,
+    scale: float | None = None,
+    offset: float | None = None,
+    overview_chunks: Sequence[Sequence[tuple[Path, tuple[int, int, int, int]]]] | None = None,
 ) -> None:
     """Assemble non-overlapping chunk GeoTIFFs into one COG at ``out_path``, atomically.
 
@@ -123,6 +133,12 @@ def mosaic_to_cog(
     nearest for categorical layers) are built level by level in bounded windows
     (:mod:`pipeline.io.overviews`) and handed to the COG driver as the VRT's own overviews.
     Memory depends on the block and window sizes and GDAL_CACHEMAX, not on the grid size.
+    ``scale`` / ``offset`` (None = not written) set the bands' GDAL scale and offset, for
+    quantised layers: readers applying them get ``stored * scale + offset``.
+    ``overview_chunks`` (None = build them here) gives, per overview level (2x, 4x, ...; as many
+    as :func:`~pipeline.io.overviews.level_sizes` with ``min_px=blocksize``), chunk files of that
+    level already downsampled as :func:`~pipeline.io.overviews.build_level` would, with windows
+    in that level's pixels: workers that hold a chunk in memory build its pyramid in parallel.
     """
     width, height = grid.width, grid.height
     common = dict(
@@ -132,6 +148,8 @@ def mosaic_to_cog(
         bands=bands,
         nodata=nodata,
         alpha=alpha,
+        scale=scale,
+        offset=offset,
     )
     with atomic_path(out_path) as tmp:
         base = tmp.with_suffix(".vrt")
@@ -140,13 +158,27 @@ def mosaic_to_cog(
             for k in range(1, len(level_sizes(width, height, min_px=blocksize)) + 1)
         ]
         vrt = tmp.with_name(f"{tmp.stem}.full.vrt")
+        if overview_chunks is not None:
+            sizes = level_sizes(width, height, min_px=blocksize)
+            if len(overview_chunks) != len(sizes):
+                raise ValueError(f"{len(overview_chunks)} overview levels given, {len(sizes)} due")
+            levels = [lv.with_suffix(".vrt") for lv in levels]
         try:
             with rasterio.Env(**GDAL_ENV):
                 base.write_text(_vrt_xml(chunks, width=width, height=height, **common))
                 previous = base
-                for level in levels:
-                    build_level(previous, level, nodata=nodata, alpha=alpha, resample=resample)
-                    previous = level
+                for k, level in enumerate(levels):
+                    if overview_chunks is None:
+                        build_level(previous, level, nodata=nodata, alpha=alpha, resample=resample)
+                        previous = level
+                        continue
+                    w, h = sizes[k]
+                    level_common = dict(
+                        common, transform=grid.transform * Affine.scale(width / w, height / h)
+                    )
+                    level.write_text(
+                        _vrt_xml(overview_chunks[k], width=w, height=h, **level_common)
+                    )
                 vrt.write_text(
                     _vrt_xml(chunks, width=width, height=height, overviews=levels, **common)
                 )

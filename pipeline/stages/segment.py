@@ -8,14 +8,15 @@ representative point lies in the tile's core: a building crossing tile borders c
 whole, when the margin (``stages.segment.overlap_m``, default 32 m) exceeds its reach from that
 point. A last step merges the tiles' footprints into ``stages/segment/buildings.gpkg`` (working
 CRS; ``id``, ``area_m2``, ``confidence``, ``source``) and their probability cores into
-``rasters/building_probability.tif`` (float32 0-1, nodata -9999).
+``rasters/building_probability.tif`` (uint8 ``round(p * 254)``, 255 = nodata, band scale
+1/254 so GDAL readers that apply scale/offset see 0-1).
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -23,14 +24,16 @@ import geopandas as gpd
 import numpy as np
 import pandas as pd
 import rasterio
+from affine import Affine
 from rasterio.windows import Window
 from rasterio.windows import transform as window_transform
 
 from pipeline.config import SegmentStageParams, Workflow
-from pipeline.constants import ELEVATION_NODATA, WORK_DIR
+from pipeline.constants import WORK_DIR
 from pipeline.grid import WorkingGrid, make_tiles, window_tuple
 from pipeline.io.atomic import write_bytes_atomic
 from pipeline.io.cog import GDAL_ENV, mosaic_to_cog, write_geotiff
+from pipeline.io.overviews import level_sizes
 from pipeline.io.vector import write_gpkg
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
@@ -38,6 +41,18 @@ from pipeline.runner.tasks import TaskSpec
 OUTPUT = "stages/segment/buildings.gpkg"
 PROBABILITY = "rasters/building_probability.tif"
 COLUMNS = ["id", "area_m2", "confidence", "source", "geometry"]
+#: The probability COG stores round(p * 254) as uint8 (255 = nodata); GDAL's band scale turns
+#: it back into 0-1 (``value * scale + offset``), a 1/508 = 0.002 quantisation step.
+PROBABILITY_LEVELS = 254
+PROBABILITY_SCALE = 1.0 / PROBABILITY_LEVELS
+PROBABILITY_NODATA = 255
+PROBABILITY_BLOCK = 512  # COG block edge, px; overviews stop once the level fits one block
+
+
+def quantise_probability(prob: np.ndarray) -> np.ndarray:
+    """Building probability (0-1, NaN = nodata) as uint8 ``round(p * 254)``, 255 = nodata."""
+    q = np.rint(np.clip(prob, 0.0, 1.0) * np.float32(PROBABILITY_LEVELS))
+    return np.where(np.isfinite(prob), q, PROBABILITY_NODATA).astype(np.uint8)
 
 
 # The stage's margin (32 m) is large, so small tiles repeat much work: a 100 m tile processes
@@ -64,8 +79,14 @@ def segment_tile(
     params: Mapping[str, Any],
     footprints_path: str,
     probability_path: str,
+    overview_paths: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Task: footprints owned by one tile (GeoJSON, working CRS) and its probability core."""
+    """Task: footprints owned by one tile (GeoJSON, working CRS) and its probability core.
+
+    ``overview_paths`` (level 1, 2, ...) receive the core's probability halved again and again
+    as the COG's overview builder would (the stage passes them when cores align with every
+    level's 2x2 blocks), so the serial COG task only assembles.
+    """
     import cv2
 
     from pipeline.segmentation import footprints_from_mask, segment_window, select_model
@@ -77,15 +98,19 @@ def segment_tile(
     stage = SegmentStageParams.model_validate(dict(params))
     lib = stage.library_params()
     pwin, cwin = Window(*padded), Window(*core)
+    available = (["red", "green", "blue"] if "ortho" in rasters else []) + [
+        n for n in ("ndsm", "dsm") if n in rasters
+    ]
+    card, session = select_model(available, stage.model, params=lib)
+    # segment_window reads the DSM only for a dsm_slope channel: skip decoding it otherwise
+    # (a third of the window's bytes)
+    wanted = {n for n in rasters if n != "dsm" or "dsm_slope" in card.channel_names}
     with rasterio.Env(**GDAL_ENV):
         arrays = {
             name: _read(path, pwin, [1, 2, 3, 4] if name == "ortho" else None)
             for name, path in rasters.items()
+            if name in wanted
         }
-    available = (["red", "green", "blue"] if "ortho" in arrays else []) + [
-        n for n in ("ndsm", "dsm") if n in arrays
-    ]
-    card, session = select_model(available, stage.model, params=lib)
     ptransform = window_transform(pwin, wg.transform)
     prob, labels = segment_window(arrays, ptransform, card=card, session=session, params=lib)
     core_bounds = rasterio.windows.bounds(cwin, wg.transform)
@@ -107,16 +132,22 @@ def segment_tile(
     write_bytes_atomic(footprints_path, text.encode())
     r0, c0 = int(cwin.row_off - pwin.row_off), int(cwin.col_off - pwin.col_off)
     core_prob = prob[r0 : r0 + int(cwin.height), c0 : c0 + int(cwin.width)]
-    core_prob = np.where(np.isfinite(core_prob), core_prob, ELEVATION_NODATA).astype("float32")
-    write_geotiff(
-        Path(probability_path),
-        core_prob[None],
-        crs_wkt=wg.crs,
-        transform=window_transform(cwin, wg.transform),
-        nodata=ELEVATION_NODATA,
-        compression="zstd",
-        compression_level=1,
-    )
+    level = quantise_probability(core_prob)[None]
+    transform = window_transform(cwin, wg.transform)
+    for k, path in enumerate((probability_path, *overview_paths)):
+        if k:
+            level = halve_probability(level)
+            transform = transform * Affine.scale(2.0)
+        # work files, read once by the COG task: the fastest zstd
+        write_geotiff(
+            Path(path),
+            level,
+            crs_wkt=wg.crs,
+            transform=transform,
+            nodata=PROBABILITY_NODATA,
+            compression="zstd",
+            compression_level=1,
+        )
     return {"buildings": len(frame), "model": card.source}
 
 
@@ -138,19 +169,68 @@ def segment_merge(*, tiles: list[str], crs_wkt: str, out_path: str) -> dict[str,
     return {"summary": {"buildings": len(merged), "models": ", ".join(sources)}}
 
 
+# rint(sum / count) for every sum of up to four uint8 values and count 1-4, in float64 as
+# pipeline.io.overviews.downsample2 computes it (count 0: nodata)
+_MEAN_LUT = np.full((5, 4 * 255 + 1), PROBABILITY_NODATA, np.uint8)
+_MEAN_LUT[1:] = np.rint(np.arange(4 * 255 + 1) / np.arange(1, 5)[:, None]).clip(0, 255)
+
+
+def halve_probability(level: np.ndarray) -> np.ndarray:
+    """2x2 average of a (1, rows, cols) uint8 probability level ignoring nodata (255), equal to
+    :func:`~pipeline.io.overviews.downsample2` (``average``) but in integers, 4x faster."""
+    _, h, w = level.shape
+    q = np.pad(level[0], ((0, h % 2), (0, w % 2)), constant_values=PROBABILITY_NODATA)
+    quad = [q[0::2, 0::2], q[0::2, 1::2], q[1::2, 0::2], q[1::2, 1::2]]
+    valid = [v != PROBABILITY_NODATA for v in quad]
+    total = sum(np.where(ok, v, 0).astype(np.uint16) for v, ok in zip(quad, valid, strict=True))
+    count = sum(ok.astype(np.uint8) for ok in valid)
+    return _MEAN_LUT[count, total][None]
+
+
+def pyramid_windows(
+    core: tuple[int, int, int, int], levels: int
+) -> list[tuple[int, int, int, int]]:
+    """A core window (col_off, row_off, width, height) at overview levels 1..``levels``."""
+    col, row, w, h = core
+    out = []
+    for k in range(1, levels + 1):
+        w, h = (w + 1) // 2, (h + 1) // 2
+        out.append((col >> k, row >> k, w, h))
+    return out
+
+
+def pyramid_levels(grid: WorkingGrid, cores: Sequence[tuple[int, int, int, int]]) -> int:
+    """Overview levels of the probability COG the tiles can build themselves, 0 or all: a
+    tile's pyramid equals the mosaic's only when its core offsets are multiples of 2**levels
+    (odd sizes occur only at the grid's right and bottom edges, padded alike)."""
+    levels = len(level_sizes(grid.width, grid.height, min_px=PROBABILITY_BLOCK))
+    step = 2**levels
+    return levels if all(c % step == 0 and r % step == 0 for c, r, _, _ in cores) else 0
+
+
 def probability_cog(
     *,
     chunks: list[tuple[str, tuple[int, int, int, int]]],
     grid: Mapping[str, Any],
     out_path: str,
+    overview_chunks: list[list[tuple[str, tuple[int, int, int, int]]]] | None = None,
 ) -> dict[str, Any]:
+    """Task: the probability COG from the tiles' cores (and pyramids, when they built them)."""
     mosaic_to_cog(
         [(Path(p), w) for p, w in chunks],
         Path(out_path),
         grid=WorkingGrid.from_dict(dict(grid)),
-        dtype="float32",
+        dtype="uint8",
         bands=1,
-        nodata=ELEVATION_NODATA,
+        nodata=PROBABILITY_NODATA,
+        scale=PROBABILITY_SCALE,
+        offset=0.0,
+        blocksize=PROBABILITY_BLOCK,
+        overview_chunks=(
+            [[(Path(p), w) for p, w in level] for level in overview_chunks]
+            if overview_chunks
+            else None
+        ),
     )
     return {}
 
@@ -177,6 +257,13 @@ class SegmentStage:
         tiles = make_tiles(grid, tile_size_m=tile_size, overlap_m=overlap)
         feet = {t.id: f"{WORK_DIR}/segment/{t.id}.geojson" for t in tiles}
         probs = {t.id: f"{WORK_DIR}/segment/probability/{t.id}.tif" for t in tiles}
+        levels = pyramid_levels(grid, [window_tuple(t.core) for t in tiles])
+        ovrs = {
+            t.id: [
+                f"{WORK_DIR}/segment/probability/{t.id}.ovr{k}.tif" for k in range(1, levels + 1)
+            ]
+            for t in tiles
+        }
         inputs = tuple(Path(p) for p in rasters.values())
         yield [
             TaskSpec(
@@ -190,8 +277,9 @@ class SegmentStage:
                     "params": params,
                     "footprints_path": str(ctx.out_dir / feet[t.id]),
                     "probability_path": str(ctx.out_dir / probs[t.id]),
+                    "overview_paths": [str(ctx.out_dir / o) for o in ovrs[t.id]],
                 },
-                outputs=(feet[t.id], probs[t.id]),
+                outputs=(feet[t.id], probs[t.id], *ovrs[t.id]),
                 inputs=inputs,
                 params={
                     "padded": window_tuple(t.padded),
@@ -222,9 +310,21 @@ class SegmentStage:
                     ],
                     "grid": grid.to_dict(),
                     "out_path": str(ctx.out_dir / PROBABILITY),
+                    "overview_chunks": [
+                        [
+                            (
+                                str(ctx.out_dir / ovrs[t.id][k]),
+                                pyramid_windows(window_tuple(t.core), levels)[k],
+                            )
+                            for t in tiles
+                        ]
+                        for k in range(levels)
+                    ]
+                    or None,
                 },
                 outputs=(PROBABILITY,),
-                inputs=tuple(ctx.out_dir / p for p in probs.values()),
+                inputs=tuple(ctx.out_dir / p for p in probs.values())
+                + tuple(ctx.out_dir / o for t in tiles for o in ovrs[t.id]),
             ),
         ]
         return StageOutput(
