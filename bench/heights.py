@@ -6,12 +6,16 @@
     python bench/heights.py delft ../shared/data
 
 Every speed contender runs in its own subprocess; peak RSS is read from the child's rusage.
+Seconds: from after the footprints are loaded and the contender's modules imported, raster
+read from disk included; median of --repeat runs.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -51,12 +55,24 @@ def _make_speed_data(out: Path, n: int, size: int, gsd: float) -> None:
     )
 
 
+_IMPORTS = {
+    "ours": ("pipeline.heights.zonal", "pipeline.heights.io"),
+    "rasterstats": ("rasterstats",),
+    "exactextract": ("exactextract", "exactextract.raster"),
+}
+
+
 def _run_one(method: str, data: Path, result: Path) -> None:
     import geopandas as gpd
     import rasterio
 
     gdf = gpd.read_file(data / "footprints.gpkg")
     stats = ["median", "percentile_70", "percentile_90", "max", "count"]
+    # Every contender's modules are imported before the clock starts (importing
+    # pipeline.heights alone takes ~0.4 s, exactextract ~0.01 s): the clock measures the
+    # zonal statistics, raster read from disk included, for all of them alike.
+    for mod in _IMPORTS.get(method.split("_")[0], ()):
+        importlib.import_module(mod)
     t0 = time.perf_counter()
     c0 = time.process_time()
     if method == "ours":
@@ -144,10 +160,11 @@ def speed(args: argparse.Namespace) -> None:
         _make_speed_data(work, args.n, args.size, args.gsd)
     methods = args.methods.split(",")
     res = {}
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     for m in methods:
         out = work / f"{m}.npz"
-        best = (np.inf, np.inf, np.inf, 0.0)  # seconds, CPU, process wall, peak RSS
-        for _ in range(args.repeat):  # best of N: the machine is shared
+        runs = []  # (seconds, CPU, process wall, peak RSS) per run
+        for _ in range(args.repeat):  # the machine is shared: median of N
             t0 = time.perf_counter()
             cmd = [sys.executable, __file__, "_one", m, str(work), str(out)]
             p = subprocess.run(cmd, check=False)
@@ -156,14 +173,16 @@ def speed(args: argparse.Namespace) -> None:
                 break
             r = np.load(out)
             peak = json.loads((work / f"{m}.rss").read_text())["peak_rss_mb"]
-            best = (min(best[0], float(r["seconds"])), min(best[1], float(r["cpu"])),
-                    min(best[2], wall), max(best[3], peak))  # fmt: skip
+            runs.append((float(r["seconds"]), float(r["cpu"]), wall, peak))
         if p.returncode != 0:
             print(f"{m}: failed ({p.returncode})")
             continue
         res[m] = np.load(out)
-        print(f"{m:18s} {best[0]:8.2f} s, CPU {best[1]:7.2f} s (process wall {best[2]:6.1f} s)"
-              f"  peak RSS {best[3]:7.0f} MB  (best of {args.repeat})")  # fmt: skip
+        sec, cpu, wall, peak = np.asarray(runs).T
+        print(f"{m:18s} median {np.median(sec):6.2f} s (min {sec.min():6.2f}), CPU "
+              f"{np.median(cpu):6.2f} s, process wall {np.median(wall):6.1f} s, peak RSS "
+              f"{peak.max():6.0f} MB  (n={len(runs)}; load "
+              f"{os.getloadavg()[0]:.2f})")  # fmt: skip
     ref = res.get("rasterstats_array") or res.get("rasterstats_path")
     if ref is not None:
         for m, r in res.items():
@@ -327,7 +346,7 @@ def main() -> None:
     s.add_argument("--size", type=int, default=4000)
     s.add_argument("--gsd", type=float, default=0.1)
     s.add_argument("--work")
-    s.add_argument("--repeat", type=int, default=1, help="runs per method; best is reported")
+    s.add_argument("--repeat", type=int, default=1, help="runs per method; median is reported")
     s.add_argument(
         "--methods",
         default="ours,ours_labels,ours_full,rasterstats_array,rasterstats_path,exactextract,"

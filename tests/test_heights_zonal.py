@@ -129,3 +129,30 @@ def test_polygon_zonal_stats_each_polygon_gets_its_pixels() -> None:
         assert np.array_equal(z.maximum[k], ref.maximum[0], equal_nan=True)
         assert z.mean[k] == pytest.approx(ref.mean[0], rel=1e-9, nan_ok=True)
     assert z.count[-1] == 0 and z.count[-2] == 0
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.int16])
+def test_polygon_zonal_stats_other_dtypes_and_all_nodata(dtype: type) -> None:
+    """Non-float32 rasters take the copying path; nodata compared in the raster's dtype."""
+    from pipeline.heights.zonal import polygon_zonal_stats
+
+    t = Affine(0.5, 0, 100.0, 0, -0.5, 300.0)
+    rng = np.random.default_rng(5)
+    polys = _random_polygons(rng, 30) + [shapely.box(100.0, 299.0, 101.0, 300.0)]
+    values = rng.integers(-300, 300, (400, 400)).astype(dtype)
+    values[rng.random(values.shape) < 0.05] = -9
+    values[0:2, 0:2] = -9  # the last box: every pixel nodata -> count 0, NaN statistics
+    z = polygon_zonal_stats(polys, values, t, percentiles=(0.0, 37.5, 70.0), nodata=-9)
+    for k, p in enumerate(polys):
+        v = values[rasterize_labels([p], t, values.shape) == 1]
+        assert z.total[k] == v.size
+        v = v[v != -9].astype(np.float32)
+        assert z.count[k] == v.size
+        if v.size == 0:
+            assert np.isnan(z.percentiles[70.0][k]) and np.isnan(z.maximum[k])
+            continue
+        for q in (0.0, 37.5, 70.0):
+            assert z.percentiles[q][k] == float(np.percentile(v, q))
+        assert z.maximum[k] == v.max() and z.minimum[k] == v.min()
+        assert z.mean[k] == pytest.approx(v.astype(np.float64).mean(), rel=1e-12)
+    assert z.count[-1] == 0 and z.total[-1] == 4

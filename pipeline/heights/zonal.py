@@ -1,4 +1,4 @@
-"""Vectorised zonal statistics: pixel-centre inclusion, one sort for every zone.
+"""Vectorised zonal statistics: pixel-centre inclusion, short row sorts for every zone.
 
 Pixel-inclusion rule (as rasterstats' default, ``all_touched=False``): a pixel belongs to a
 polygon when its centre lies inside the polygon (GDAL's rasteriser rule; holes excluded).
@@ -8,9 +8,10 @@ calls), so medians agree with rasterstats exactly under the same inclusion rule.
 Two ways in: :func:`zonal_stats` over a label raster (:func:`rasterize_labels`; overlapping
 polygons: the later wins the pixel), and the fast path :func:`polygon_zonal_stats`, which
 lists each polygon's pixels with a vectorised scanline (:func:`polygon_pixels`, GDAL's rule
-reproduced, every polygon gets all its pixels) and never builds a label raster. Both end in
-:func:`zone_stats`: a single ``np.sort`` of 64-bit keys ``zone << 32 | orderable(value)``
-groups the pixels by zone and orders each group, with no per-zone Python loop.
+reproduced, every polygon gets all its pixels) and never builds a label raster. Both put
+each zone's values in one row of a padded 2-D block (zones of similar size share a block) and
+sort the rows (numpy's SIMD sort on short, cache-sized rows: ~ n log(zone size) instead of one
+n log n sort); order statistics are read by index arithmetic, with no per-zone Python loop.
 """
 
 from __future__ import annotations
@@ -22,8 +23,6 @@ import numpy as np
 import rasterio.features
 import shapely
 from affine import Affine
-
-_SIGN32 = np.uint32(0x80000000)
 
 
 def rasterize_labels(
@@ -55,24 +54,6 @@ def rasterize_labels(
         dtype="int32",
         all_touched=False,
     )
-
-
-def _orderable(values: np.ndarray) -> np.ndarray:
-    """float32 -> uint32 with the same order (IEEE trick: flip all bits of negatives, else
-    the sign bit)."""
-    bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
-    # Arithmetic shift: all ones for negatives, zero otherwise.
-    mask = (bits.view(np.int32) >> 31).view(np.uint32)
-    mask |= _SIGN32
-    return bits ^ mask
-
-
-def _from_orderable(bits: np.ndarray) -> np.ndarray:
-    bits = np.ascontiguousarray(bits, dtype=np.uint32)
-    # Keys with the sign bit set came from non-negative values.
-    mask = (~bits).view(np.int32) >> 31
-    mask = mask.view(np.uint32) | _SIGN32
-    return (bits ^ mask).view(np.float32)
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,72 +126,136 @@ def zone_stats(
 ) -> ZonalStats:
     """Statistics of ``values`` grouped by ``zone`` (0-based, ``0 <= zone < n_zones``).
 
-    The shared core of the raster, polygon and point paths: one sort of 64-bit keys
-    ``zone << 32 | orderable(float32 value)``. ``values`` must be finite; ``total`` (pixels
-    per zone, valid or not) defaults to the counts.
+    The shared core of the raster, polygon and point paths (see :func:`_segment_stats`).
+    ``values`` must be finite; ``total`` (pixels per zone, valid or not) defaults to the counts.
     """
     zone = np.asarray(zone)
-    values = np.ascontiguousarray(values, dtype=np.float32)
-    # Key = zone in the high word, orderable value bits in the low word, written in place
-    # through a uint32 view (no 64-bit temporaries); after the sort only the few order
-    # statistics needed are read back from the low words.
-    keys = np.empty(zone.size, dtype=np.uint64)
-    w_lo, w_hi = (0, 1) if np.little_endian else (1, 0)
-    words = keys.view(np.uint32).reshape(-1, 2)
-    words[:, w_lo] = _orderable(values)
-    words[:, w_hi] = zone
-    del words
-    keys.sort()
-    low = keys.view(np.uint32)[w_lo::2]
-    # Zone boundaries from the sorted keys (no bincount over every pixel).
-    bounds = np.searchsorted(keys, np.arange(n_zones + 1, dtype=np.uint64) << np.uint64(32))
-    count = np.diff(bounds).astype(np.int64)
+    values = np.asarray(values, dtype=np.float32)
+    if zone.size > 1 and not bool(np.all(zone[1:] >= zone[:-1])):
+        order = np.argsort(zone, kind="stable")
+        zone, values = zone[order], values[order]
+    size = np.bincount(zone, minlength=n_zones).astype(np.int64)
+    return _segment_stats(values, size, percentiles=percentiles, total=total)
 
-    def at(index: np.ndarray) -> np.ndarray:
-        return _from_orderable(low[index])
 
-    has = count > 0
-    start = bounds[:-1]
-    end = bounds[1:]
-    # Sums in float64 over each zone's values; the polygon path hands zones in order already.
-    in_order = zone.size < 2 or bool(np.all(zone[1:] >= zone[:-1]))
-    ordered = values if in_order else _from_orderable(low)
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    """Padded 2-D blocks of zone rows: zones of similar size share a block of equal rows."""
+
+    row_base: np.ndarray  # int64 per zone: first slot of its row (0 for empty zones)
+    width: np.ndarray  # int64 per zone: row length (0 for empty zones)
+    blocks: list[tuple[int, int, int, np.ndarray]]  # (first slot, rows, width, zones)
+    n_slots: int
+
+
+def _layout(size: np.ndarray) -> _Layout:
+    # Size classes a factor 2**0.25 wide: padding adds < 19 % slots; few blocks (Python loop).
+    n_zones = size.size
+    cls = np.where(size > 0, np.floor(4.0 * np.log2(np.maximum(size, 1))).astype(np.int64), -1)
+    by_cls = np.argsort(cls, kind="stable")
+    groups = np.split(by_cls, np.flatnonzero(np.diff(cls[by_cls])) + 1)
+    row_base = np.zeros(n_zones, np.int64)
+    row_width = np.zeros(n_zones, np.int64)
+    blocks: list[tuple[int, int, int, np.ndarray]] = []
+    offset = 0
+    for g in groups:
+        if g.size == 0 or cls[g[0]] < 0:
+            continue
+        width = int(size[g].max())
+        row_base[g] = offset + np.arange(g.size, dtype=np.int64) * width
+        row_width[g] = width
+        blocks.append((offset, g.size, width, g))
+        offset += g.size * width
+    return _Layout(row_base, row_width, blocks, offset)
+
+
+def _segment_stats(
+    values: np.ndarray,
+    size: np.ndarray,
+    *,
+    percentiles: Sequence[float],
+    total: np.ndarray | None = None,
+) -> ZonalStats:
+    """Statistics of zone-contiguous finite ``values``: zone ``i`` is the next ``size[i]``."""
+    lay = _layout(size)
+    buf = np.full(lay.n_slots, np.inf, np.float32)
+    if values.size:
+        start = np.cumsum(size) - size
+        itype = np.int32 if lay.n_slots < 2**31 else np.int64
+        dest = np.repeat((lay.row_base - start).astype(itype), size)
+        dest += np.arange(values.size, dtype=itype)
+        buf[dest] = values
+        del dest
+    return _padded_stats(buf, lay, size, percentiles=percentiles, total=total)
+
+
+def _padded_stats(
+    buf: np.ndarray,
+    lay: _Layout,
+    size: np.ndarray,
+    *,
+    percentiles: Sequence[float],
+    nodata: float | None = None,
+    total: np.ndarray | None = None,
+) -> ZonalStats:
+    """Statistics from zone rows in padded blocks; ``buf`` (float32) is overwritten.
+
+    Row ``z`` holds zone ``z``'s ``size[z]`` values, then padding (any value). Each block:
+    padding, non-finite and ``nodata`` values become +inf, the rows are sorted (numpy's SIMD
+    sort on short, cache-sized rows: ~ n log(zone size) instead of one n log n sort of
+    64-bit keys), so each row starts with its ``count`` valid values in order and the order
+    statistics are read by index arithmetic.
+    """
+    n_zones = size.size
+    count = np.zeros(n_zones, np.int64)
     sums = np.zeros(n_zones)
-    if has.any():
-        sums[has] = np.add.reduceat(ordered, start[has], dtype=np.float64)
-    del ordered
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = sums / count
-    if total is None:
-        total = count.copy()
+    nd = None if nodata is None or not np.isfinite(nodata) else np.float32(nodata)
+    for off, rows, width, g in lay.blocks:
+        block = buf[off : off + rows * width].reshape(rows, width)
+        drop = ~np.isfinite(block)
+        if nd is not None:
+            drop |= block == nd
+        drop |= np.arange(width) >= size[g][:, None]
+        np.copyto(block, np.float32(np.inf), where=drop)
+        count[g] = width - np.count_nonzero(drop, axis=1)
+        block.sort(axis=1)
+        # float64 sums of the valid values, block by block (no full-size float64 temporary).
+        sums[g] = block.sum(axis=1, dtype=np.float64, where=block < np.inf)
+    has = count > 0
+
+    def at(k: np.ndarray) -> np.ndarray:
+        """k-th smallest valid value of each zone (float32; garbage where ``count == 0``)."""
+        if not buf.size:
+            return np.zeros(n_zones, np.float32)
+        return buf[np.where(has, lay.row_base + k, 0)]
+
     nan = np.full(n_zones, np.nan)
-    mean = np.where(has, mean, nan)
-    if keys.size:
-        minimum = np.where(has, at(np.where(has, start, 0)).astype(np.float64), nan)
-        maximum = np.where(has, at(np.where(has, end - 1, 0)).astype(np.float64), nan)
-    else:
-        minimum, maximum = nan.copy(), nan.copy()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(has, sums / np.maximum(count, 1), nan)
+    last = (count - 1).clip(min=0)
+    minimum = np.where(has, at(np.zeros(n_zones, np.int64)).astype(np.float64), nan)
+    maximum = np.where(has, at(last).astype(np.float64), nan)
     pct: dict[float, np.ndarray] = {}
     for q in percentiles:
         # numpy 'linear' (H&F 7), computed exactly as np.percentile does on a float32 array
         # (rasterstats' path): virtual index n*q + (1 - q) - 1, weights rounded to float32.
         qf = float(q) / 100.0
         pos = np.maximum(count * qf + (1.0 - qf) - 1.0, 0.0)
-        lo = np.minimum(np.floor(pos), (count - 1).clip(min=0)).astype(np.int64)
+        lo = np.minimum(np.floor(pos), last).astype(np.int64)
         gamma = pos - lo
-        hi = np.minimum(lo + 1, (count - 1).clip(min=0))
-        if keys.size:
-            a = at(np.where(has, start + lo, 0))
-            b = at(np.where(has, start + hi, 0))
+        hi = np.minimum(lo + 1, last)
+        a = at(lo)
+        b = at(hi)
+        with np.errstate(invalid="ignore", over="ignore"):
             d = b - a
             p = np.where(
                 gamma >= 0.5,
                 b - d * (1.0 - gamma).astype(np.float32),
                 a + d * gamma.astype(np.float32),
             )
-            pct[float(q)] = np.where(has, p.astype(np.float64), nan)
-        else:
-            pct[float(q)] = nan.copy()
+        pct[float(q)] = np.where(has, p.astype(np.float64), nan)
+    if total is None:
+        total = count.copy()
     return ZonalStats(count, total, minimum, maximum, mean, pct)
 
 
@@ -228,6 +273,99 @@ def group_pixels(labels: np.ndarray, n_zones: int, valid: np.ndarray | None = No
     count = np.bincount(zl, minlength=n_zones + 1)[1:].astype(np.int64)
     start = np.cumsum(count) - count
     return order, start, count
+
+
+def _polygon_runs(
+    geometries: Sequence[shapely.Geometry] | np.ndarray,
+    transform: Affine,
+    shape: tuple[int, int],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scanline runs ``(zone, first flat index, length)`` (int64, sorted by zone); see
+    :func:`polygon_pixels` for the rule."""
+    height, width = shape
+    geoms = np.asarray(geometries, dtype=object)
+    keep = np.flatnonzero(~(shapely.is_missing(geoms) | shapely.is_empty(geoms)))
+    empty = (np.empty(0, np.int64),) * 3
+    if keep.size == 0:
+        return empty
+    parts, part_of = shapely.get_parts(geoms[keep], return_index=True)
+    polys = shapely.get_type_id(parts) == 3
+    parts, part_of = parts[polys], part_of[polys]
+    rings, ring_of = shapely.get_rings(parts, return_index=True)
+    xy, vertex_of = shapely.get_coordinates(rings, return_index=True)
+    if xy.shape[0] < 2:
+        return empty
+    inv = ~transform
+    px = inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c
+    py = inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f
+    same = vertex_of[:-1] == vertex_of[1:]  # consecutive vertices of one (closed) ring
+    e0 = np.flatnonzero(same)
+    e1 = e0 + 1
+    zone_e = keep[part_of[ring_of[vertex_of[e0]]]]
+    lo_is_0 = py[e0] <= py[e1]
+    xl, yl = np.where(lo_is_0, px[e0], px[e1]), np.where(lo_is_0, py[e0], py[e1])
+    xh, yh = np.where(lo_is_0, px[e1], px[e0]), np.where(lo_is_0, py[e1], py[e0])
+    # Rows whose centre line r + 0.5 lies in [yl, yh): horizontal edges cross none.
+    r0 = np.clip(np.ceil(yl - 0.5), 0, height).astype(np.int64)
+    r1 = np.clip(np.ceil(yh - 0.5), 0, height).astype(np.int64)
+    n_cross = np.maximum(r1 - r0, 0)
+    edge = np.repeat(np.arange(e0.size), n_cross)
+    row = np.repeat(r0 - (np.cumsum(n_cross) - n_cross), n_cross) + np.arange(edge.size)
+    dy = row + 0.5
+    x = (dy - yl[edge]) * (xh[edge] - xl[edge]) / (yh[edge] - yl[edge]) + xl[edge]
+    zr = zone_e[edge] * np.int64(height) + row
+    # Each (polygon, row) holds an even number of crossings (closed rings): pair them in x
+    # order. Each edge's rows ascend, so a stable sort on (polygon, row) alone is fast
+    # (timsort merges the runs); when every (polygon, row) has exactly two crossings (convex
+    # outlines) min/max orders each pair, else a full lexsort orders x within each group.
+    order = np.argsort(zr, kind="stable")
+    zr, x = zr[order], x[order]
+    pairs = zr.size % 2 == 0 and bool(
+        np.all(zr[0::2] == zr[1::2]) and np.all(zr[2::2] > zr[1:-1:2])
+    )
+    if pairs:
+        xa, xb = x[0::2], x[1::2]
+        x0, x1 = np.minimum(xa, xb), np.maximum(xa, xb)
+    else:
+        order = np.lexsort((x, zr))
+        x = x[order]
+        x0, x1 = x[0::2], x[1::2]
+        zr = zr[order]
+    c0 = np.clip(np.floor(x0 + 0.5), 0, width).astype(np.int64)
+    c1 = np.clip(np.floor(x1 + 0.5), 0, width).astype(np.int64)
+    zr = zr[0::2]
+    # GDAL also burns a horizontal edge lying exactly on a row's centre line (a tie the
+    # half-open rule above leaves out, e.g. the bottom edge of a box through pixel centres).
+    flat_y = yl == yh
+    tie = flat_y & (yl - 0.5 == np.floor(yl - 0.5)) & (yl - 0.5 >= 0) & (yl - 0.5 < height)
+    if tie.any():
+        xa = np.minimum(xl[tie], xh[tie])
+        xb = np.maximum(xl[tie], xh[tie])
+        c0 = np.concatenate([c0, np.clip(np.floor(xa + 0.5), 0, width).astype(np.int64)])
+        c1 = np.concatenate([c1, np.clip(np.floor(xb + 0.5), 0, width).astype(np.int64)])
+        zr = np.concatenate([zr, zone_e[tie] * np.int64(height) + (yl[tie] - 0.5).astype(np.int64)])
+    span = np.maximum(c1 - c0, 0)
+    base = (zr % height) * width + c0
+    run_zone = zr // height
+    if tie.any():  # tie spans may repeat pixels already inside: keep each pixel once
+        zone, flat = _runs_to_pixels(run_zone, base, span, height * width)
+        key = np.unique(zone.astype(np.int64) * (height * width) + flat)
+        run_zone, base = key // (height * width), key % (height * width)
+        span = np.ones(key.size, np.int64)
+    return run_zone, base, span
+
+
+def _runs_to_pixels(
+    run_zone: np.ndarray, base: np.ndarray, span: np.ndarray, n_pixels: int
+) -> tuple[np.ndarray, np.ndarray]:
+    # int32 indices where they fit: half the memory traffic of the per-pixel arrays.
+    itype = np.int32 if n_pixels < 2**31 else np.int64
+    n_px = int(span.sum())
+    offset = (base - (np.cumsum(span) - span)).astype(itype)
+    flat = np.repeat(offset, span)
+    flat += np.arange(n_px, dtype=itype)
+    zone = np.repeat(run_zone.astype(np.int32), span)
+    return zone, flat
 
 
 def polygon_pixels(
@@ -259,67 +397,8 @@ def polygon_pixels(
         0-based geometry index (int32) and row-major pixel index (int32, int64 for rasters
         of 2**31 pixels or more), sorted by zone.
     """
-    height, width = shape
-    geoms = np.asarray(geometries, dtype=object)
-    keep = np.flatnonzero(~(shapely.is_missing(geoms) | shapely.is_empty(geoms)))
-    empty = (np.empty(0, np.int64), np.empty(0, np.int64))
-    if keep.size == 0:
-        return empty
-    parts, part_of = shapely.get_parts(geoms[keep], return_index=True)
-    polys = shapely.get_type_id(parts) == 3
-    parts, part_of = parts[polys], part_of[polys]
-    rings, ring_of = shapely.get_rings(parts, return_index=True)
-    xy, vertex_of = shapely.get_coordinates(rings, return_index=True)
-    if xy.shape[0] < 2:
-        return empty
-    inv = ~transform
-    px = inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c
-    py = inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f
-    same = vertex_of[:-1] == vertex_of[1:]  # consecutive vertices of one (closed) ring
-    e0 = np.flatnonzero(same)
-    e1 = e0 + 1
-    zone_e = keep[part_of[ring_of[vertex_of[e0]]]]
-    lo_is_0 = py[e0] <= py[e1]
-    xl, yl = np.where(lo_is_0, px[e0], px[e1]), np.where(lo_is_0, py[e0], py[e1])
-    xh, yh = np.where(lo_is_0, px[e1], px[e0]), np.where(lo_is_0, py[e1], py[e0])
-    # Rows whose centre line r + 0.5 lies in [yl, yh): horizontal edges cross none.
-    r0 = np.clip(np.ceil(yl - 0.5), 0, height).astype(np.int64)
-    r1 = np.clip(np.ceil(yh - 0.5), 0, height).astype(np.int64)
-    n_cross = np.maximum(r1 - r0, 0)
-    edge = np.repeat(np.arange(e0.size), n_cross)
-    row = np.repeat(r0 - (np.cumsum(n_cross) - n_cross), n_cross) + np.arange(edge.size)
-    dy = row + 0.5
-    x = (dy - yl[edge]) * (xh[edge] - xl[edge]) / (yh[edge] - yl[edge]) + xl[edge]
-    zr = zone_e[edge] * np.int64(height) + row
-    order = np.lexsort((x, zr))
-    zr, x = zr[order], x[order]
-    # Each (polygon, row) holds an even number of crossings (closed rings): pair them.
-    c0 = np.clip(np.floor(x[0::2] + 0.5), 0, width).astype(np.int64)
-    c1 = np.clip(np.floor(x[1::2] + 0.5), 0, width).astype(np.int64)
-    zr = zr[0::2]
-    # GDAL also burns a horizontal edge lying exactly on a row's centre line (a tie the
-    # half-open rule above leaves out, e.g. the bottom edge of a box through pixel centres).
-    flat_y = yl == yh
-    tie = flat_y & (yl - 0.5 == np.floor(yl - 0.5)) & (yl - 0.5 >= 0) & (yl - 0.5 < height)
-    if tie.any():
-        xa = np.minimum(xl[tie], xh[tie])
-        xb = np.maximum(xl[tie], xh[tie])
-        c0 = np.concatenate([c0, np.clip(np.floor(xa + 0.5), 0, width).astype(np.int64)])
-        c1 = np.concatenate([c1, np.clip(np.floor(xb + 0.5), 0, width).astype(np.int64)])
-        zr = np.concatenate([zr, zone_e[tie] * np.int64(height) + (yl[tie] - 0.5).astype(np.int64)])
-    span = np.maximum(c1 - c0, 0)
-    base = (zr % height) * width + c0
-    n_px = int(span.sum())
-    # int32 indices where they fit: half the memory traffic of the per-pixel arrays.
-    itype = np.int32 if height * width < 2**31 else np.int64
-    offset = (base - (np.cumsum(span) - span)).astype(itype)
-    flat = np.repeat(offset, span)
-    flat += np.arange(n_px, dtype=itype)
-    zone = np.repeat((zr // height).astype(np.int32), span)
-    if tie.any():  # tie spans may repeat pixels already inside: keep each pixel once
-        key = np.unique(zone.astype(np.int64) * (height * width) + flat)
-        zone, flat = (key // (height * width)).astype(np.int32), key % (height * width)
-    return zone, flat
+    run_zone, base, span = _polygon_runs(geometries, transform, shape)
+    return _runs_to_pixels(run_zone, base, span, shape[0] * shape[1])
 
 
 def polygon_zonal_stats(
@@ -334,7 +413,8 @@ def polygon_zonal_stats(
 
     Same statistics and percentile definition as :func:`zonal_stats`, without a label raster:
     :func:`polygon_pixels` lists each polygon's pixels (overlapping polygons each get theirs),
-    one gather reads their values, one sort orders them. Index ``i`` is geometry ``i``.
+    one gather reads their values, short row sorts order them (:func:`_segment_stats`).
+    Index ``i`` is geometry ``i``.
 
     Parameters
     ----------
@@ -350,10 +430,63 @@ def polygon_zonal_stats(
         Value marking missing pixels (NaN always does).
     """
     n = len(geometries)
-    zone, flat = polygon_pixels(geometries, transform, values.shape)
-    val = np.asarray(values).ravel()[flat]
-    total = np.bincount(zone, minlength=n).astype(np.int64)
-    ok = np.isfinite(val)
+    run_zone, base, span = _polygon_runs(geometries, transform, values.shape)
+    size = np.bincount(run_zone, weights=span, minlength=n).astype(np.int64)
+    lay = _layout(size)
+    pidx = _padded_pixel_index(run_zone, base, span, size, lay, values.size)
+    flat_values = np.asarray(values).ravel()
+    if flat_values.dtype == np.float32 and pidx.dtype == np.int32:
+        # Gather in place over the index array: one padded array is the only per-pixel
+        # allocation (fresh pages are a large share of the time here).
+        buf = np.take(flat_values, pidx, out=pidx.view(np.float32), mode="clip")
+        return _padded_stats(buf, lay, size, percentiles=percentiles, nodata=nodata, total=size)
+    raw = flat_values[pidx]
+    del pidx
+    buf = raw.astype(np.float32)
     if nodata is not None and np.isfinite(nodata):
-        ok &= val != np.asarray(nodata, dtype=val.dtype)
-    return zone_stats(zone[ok], val[ok], n, percentiles=percentiles, total=total)
+        # nodata compared in the raster's own dtype, then marked NaN (dropped like NaN).
+        buf[raw == np.asarray(nodata, dtype=raw.dtype)] = np.nan
+    del raw
+    return _padded_stats(buf, lay, size, percentiles=percentiles, total=size)
+
+
+def _padded_pixel_index(
+    run_zone: np.ndarray,
+    base: np.ndarray,
+    span: np.ndarray,
+    size: np.ndarray,
+    lay: _Layout,
+    n_pixels: int,
+) -> np.ndarray:
+    """Flat pixel index of every slot of the padded layout (padding reads pixel 0, 1, ...).
+
+    Runs (sorted by zone) are placed zone by zone in the layout's row order, each zone's row
+    ending with a padding segment; the index is a running sum of +1 steps with a jump at each
+    segment start (one array, no per-pixel ``repeat`` + ``arange``).
+    """
+    itype = np.int32 if n_pixels < 2**31 and lay.n_slots < 2**31 else np.int64
+    pidx = np.ones(lay.n_slots, itype)
+    if lay.n_slots == 0:
+        return pidx
+    runs_per_zone = np.bincount(run_zone, minlength=size.size)
+    first_run = np.cumsum(runs_per_zone) - runs_per_zone
+    zo = np.concatenate([g for _, _, _, g in lay.blocks])  # zones in slot order
+    nr = runs_per_zone[zo]
+    n_runs = int(nr.sum())
+    cum = np.cumsum(nr)
+    run_perm = np.repeat(first_run[zo] - (cum - nr), nr) + np.arange(n_runs)
+    run_seg = np.arange(n_runs) + np.repeat(np.arange(zo.size), nr)
+    pad_seg = cum + np.arange(zo.size)
+    seg_len = np.empty(n_runs + zo.size, np.int64)
+    seg_base = np.zeros(n_runs + zo.size, np.int64)
+    seg_len[run_seg] = span[run_perm]
+    seg_base[run_seg] = base[run_perm]
+    seg_len[pad_seg] = lay.width[zo] - size[zo]
+    keep = seg_len > 0
+    seg_len, seg_base = seg_len[keep], seg_base[keep]
+    seg_start = np.cumsum(seg_len) - seg_len
+    jump = seg_base.copy()
+    jump[1:] -= seg_base[:-1] + seg_len[:-1] - 1  # from the previous segment's last index
+    pidx[seg_start] = jump
+    np.add.accumulate(pidx, out=pidx)
+    return pidx
