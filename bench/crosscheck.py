@@ -194,16 +194,21 @@ def accuracy(
             if v["false_positives"] or v["false_negatives"]:
                 print(f"seed {seed} {kind}: FP {v['false_positives']} FN {v['false_negatives']}")
         print(f"seed {seed}: drift error {s.get('drift_error_m')} m", flush=True)
-    print(f"{'kind':14s} {'true':>5s} {'pred':>5s} {'tp':>5s} {'prec':>6s} {'recall':>6s}")
-    for kind, t in totals.items():
-        p = t["tp"] / t["predicted"] if t["predicted"] else float("nan")
-        r = t["tp"] / t["true"] if t["true"] else float("nan")
-        print(f"{kind:14s} {t['true']:5d} {t['predicted']:5d} {t['tp']:5d} {p:6.3f} {r:6.3f}")
+    _print_totals(totals)
     print(
         f"drift error: max {np.nanmax(drift_errors):.3f} m, median "
         f"{np.nanmedian(drift_errors):.3f} m over {len(seeds)} seeds"
     )
     return {"totals": totals, "drift_errors": drift_errors}
+
+
+def _print_totals(totals: dict[str, dict[str, int]]) -> None:
+    """Precision/recall table per injected kind."""
+    print(f"{'kind':14s} {'true':>5s} {'pred':>5s} {'tp':>5s} {'prec':>6s} {'recall':>6s}")
+    for kind, t in totals.items():
+        p = t["tp"] / t["predicted"] if t["predicted"] else float("nan")
+        r = t["tp"] / t["true"] if t["true"] else float("nan")
+        print(f"{kind:14s} {t['true']:5d} {t['predicted']:5d} {t['tp']:5d} {p:6.3f} {r:6.3f}")
 
 
 def _run(cmd: list[str]) -> None:
@@ -287,11 +292,7 @@ def pipeline_accuracy(
         if verbose:
             for r in rows:
                 print(f"   {r}")
-    print(f"{'kind':14s} {'true':>5s} {'pred':>5s} {'tp':>5s} {'prec':>6s} {'recall':>6s}")
-    for kind, t in totals.items():
-        p = t["tp"] / t["predicted"] if t["predicted"] else float("nan")
-        r = t["tp"] / t["true"] if t["true"] else float("nan")
-        print(f"{kind:14s} {t['true']:5d} {t['predicted']:5d} {t['tp']:5d} {p:6.3f} {r:6.3f}")
+    _print_totals(totals)
     print(
         f"drift error: max {np.nanmax(drift_errors):.3f} m, median "
         f"{np.nanmedian(drift_errors):.3f} m; CI contains the shift in {ci_hits}/{len(seeds)}"

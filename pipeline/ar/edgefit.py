@@ -22,6 +22,20 @@ from pipeline.ar.solver import Priors, log_so3
 _ROT_COLS = {"position": [], "4dof": [2], "6dof": [0, 1, 2]}
 
 
+def _prior_residuals(priors: Priors, cols: list[int], Rc: NDArray, Cc: NDArray) -> NDArray:
+    """Whitened sensor-prior residuals: heading, tilt (free rotation components), camera up."""
+    pri = []
+    if priors.R_sensor is not None:
+        w = -log_so3(priors.R_sensor.T @ Rc)  # Rc = R_sensor Exp(w)^T
+        if 2 in cols and priors.heading_sigma_rad:
+            pri.append(w[2] / priors.heading_sigma_rad)
+        if 0 in cols and priors.tilt_sigma_rad:
+            pri.extend([w[0] / priors.tilt_sigma_rad, w[1] / priors.tilt_sigma_rad])
+    if priors.camera_up_m is not None:
+        pri.append((Cc[2] - priors.camera_up_m) / priors.camera_up_sigma_m)
+    return np.asarray(pri, float)
+
+
 def _apply(R: NDArray, C: NDArray, x: NDArray, cols: list[int]) -> tuple[NDArray, NDArray]:
     w = np.zeros(3)
     w[cols] = x[3:]
@@ -78,16 +92,7 @@ def edge_step(
         z = np.maximum(Xc[:, 2], 1e-6)
         uv = np.column_stack((fx * Xc[:, 0] / z + cx, fy * Xc[:, 1] / z + cy))
         e = np.einsum("ij,ij->i", uv - target_px, normal)
-        pri = []
-        if priors.R_sensor is not None:
-            w = -log_so3(priors.R_sensor.T @ Rc)  # Rc = R_sensor Exp(w)^T
-            if 2 in cols and priors.heading_sigma_rad:
-                pri.append(w[2] / priors.heading_sigma_rad)
-            if 0 in cols and priors.tilt_sigma_rad:
-                pri.extend([w[0] / priors.tilt_sigma_rad, w[1] / priors.tilt_sigma_rad])
-        if priors.camera_up_m is not None:
-            pri.append((Cc[2] - priors.camera_up_m) / priors.camera_up_sigma_m)
-        return e, np.asarray(pri, float)
+        return e, _prior_residuals(priors, cols, Rc, Cc)
 
     for it in range(iterations + 1):
         e, pr = resid(R, C)
@@ -160,16 +165,7 @@ def field_step(
         return intrinsics.distort_normalized(Xc[:, :2] / z[:, None])
 
     def priors_res(Rc: NDArray, Cc: NDArray) -> NDArray:
-        pri = []
-        if priors.R_sensor is not None:
-            w = -log_so3(priors.R_sensor.T @ Rc)
-            if 2 in cols and priors.heading_sigma_rad:
-                pri.append(w[2] / priors.heading_sigma_rad)
-            if 0 in cols and priors.tilt_sigma_rad:
-                pri.extend([w[0] / priors.tilt_sigma_rad, w[1] / priors.tilt_sigma_rad])
-        if priors.camera_up_m is not None:
-            pri.append((Cc[2] - priors.camera_up_m) / priors.camera_up_sigma_m)
-        return np.asarray(pri, float)
+        return _prior_residuals(priors, cols, Rc, Cc)
 
     eps = 1e-6
     for _ in range(iterations):

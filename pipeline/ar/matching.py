@@ -185,20 +185,7 @@ def match_corners(
         if key == prev:
             break
         prev = key
-        prob = PoseProblem(
-            tpl.intrinsics,
-            det[pi],
-            W[ci],
-            tpl.R_sensor,
-            C_gps=tpl.C_gps,
-            pixel_sigma_px=tpl.pixel_sigma_px,
-            horizontal_sigma_m=tpl.horizontal_sigma_m,
-            vertical_sigma_m=tpl.vertical_sigma_m,
-            heading_sigma_deg=tpl.heading_sigma_deg,
-            tilt_sigma_deg=tpl.tilt_sigma_deg,
-            camera_up_m=tpl.camera_up_m,
-            camera_up_sigma_m=tpl.camera_up_sigma_m,
-        )
+        prob = tpl.with_correspondences(det[pi], W[ci])
         est = estimate(prob, method)
         if not est.ok:
             best = (pi, ci)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from pipeline.ar.camera import Intrinsics, check_rotation
 
@@ -74,6 +74,13 @@ class PoseProblem:
     tilt_sigma_deg: float = 1.0
     camera_up_m: float | None = None
     camera_up_sigma_m: float = 0.2
+
+    def with_correspondences(
+        self, pixels: ArrayLike, world: ArrayLike, pixel_sigma_px: float | None = None
+    ) -> PoseProblem:
+        """The same sensors and camera with other correspondences (and pixel sigma)."""
+        sigma = self.pixel_sigma_px if pixel_sigma_px is None else pixel_sigma_px
+        return replace(self, pixels=pixels, world=world, pixel_sigma_px=sigma)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pixels", np.asarray(self.pixels, float).reshape(-1, 2))

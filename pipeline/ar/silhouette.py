@@ -251,23 +251,6 @@ def _corners(
     return det[keep], V[v_of_d[keep]]
 
 
-def _problem(tpl: PoseProblem, pixels: NDArray, world: NDArray, sigma: float) -> PoseProblem:
-    return PoseProblem(
-        tpl.intrinsics,
-        pixels,
-        world,
-        tpl.R_sensor,
-        C_gps=tpl.C_gps,
-        pixel_sigma_px=sigma,
-        horizontal_sigma_m=tpl.horizontal_sigma_m,
-        vertical_sigma_m=tpl.vertical_sigma_m,
-        heading_sigma_deg=tpl.heading_sigma_deg,
-        tilt_sigma_deg=tpl.tilt_sigma_deg,
-        camera_up_m=tpl.camera_up_m,
-        camera_up_sigma_m=tpl.camera_up_sigma_m,
-    )
-
-
 def _rows(pix_e, n_e, P_e, pix_c, P_c):
     """Point-to-edge rows: edges once along their normal, corners twice (u and v)."""
     ex = np.tile([1.0, 0.0], (len(pix_c), 1))
@@ -371,7 +354,7 @@ def align_silhouette(
         cv2.Sobel(sd_obs, cv2.CV_32F, 1, 0, ksize=3) / 8.0,
         cv2.Sobel(sd_obs, cv2.CV_32F, 0, 1, ksize=3) / 8.0,
     )
-    pre = _problem(tpl, np.zeros((0, 2)), np.zeros((0, 3)), tpl.pixel_sigma_px)
+    pre = tpl.with_correspondences(np.zeros((0, 2)), np.zeros((0, 3)))
     priors = priors_of(pre)
     ctx = _Ctx(scene, tpl, sd_obs, grad_obs, priors, method, step, max_points, tol_m, tol_deg)
     R, C, it, fail = _icp(ctx, R, C, (gate_px, gate_px / 3.0), max_iter)
@@ -449,7 +432,7 @@ def _icp(ctx: _Ctx, R, C, gates: tuple[float, ...], max_iter: int):
             )
         lam = np.einsum("ij,ij->i", targets - edges.uv[k], edges.normal[k])
         if ctx.method == "auto":  # the model auto would pick for these matches (their spread)
-            sel = _problem(tpl, targets, edges.world[k], tpl.pixel_sigma_px)
+            sel = tpl.with_correspondences(targets, edges.world[k])
             dof_method = choose_method(sel, len(k))[0]
         else:
             dof_method = ctx.method
@@ -522,7 +505,7 @@ def _final(
         cpx, cw = _corners(scene, tpl, R, C, scene.vertices, rend, obs)
     pix, wor = np.vstack((targets, cpx)), np.vstack((edges.world[k], cw))
     kind = np.array(["edge"] * ne + ["corner"] * len(cpx), "<U6")
-    est = estimate(_problem(tpl, pix, wor, sigma), method)
+    est = estimate(tpl.with_correspondences(pix, wor, sigma), method)
     est.notes = (
         notes
         + [
