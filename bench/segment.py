@@ -22,7 +22,8 @@ Variants: ``fp32`` / ``int8`` (bundled U-Net, fused, large clipped windows), ``f
 windows, one process with 2 onnxruntime threads: the stage's old set-up), ``stage-io`` (the
 stage's own ``segment_tile`` task: COG window reads, GeoJSON + uint8 probability GeoTIFF and
 overview-pyramid writes, then its merge and probability-COG tasks in the main process, serially
-as in the stage). Only ``stage-io`` includes I/O.
+as in the stage; ``stage-io-int8`` the same with the int8 model). Only the ``stage-io``
+variants include I/O.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ VARIANTS = {
     "legacy": ("building-rgbn-unet8", "fused", "card", False),
     # the stage's own tile task (COG window reads, GeoJSON + GeoTIFF writes) and its merge
     "stage-io": ("building-rgbn-unet8", "fused", None, True),
+    "stage-io-int8": ("building-rgbn-unet8-int8", "fused", None, True),
 }
 
 _SURVEY: dict[str, Any] = {}  # set before forking: workers inherit the arrays (copy-on-write)
@@ -78,8 +80,8 @@ def _init_worker(threads: int) -> None:
 def _tile(args: tuple[int, str]) -> dict[str, Any]:
     """One tile in a worker: returns timings, CPU time, RSS, footprint count."""
     i, variant = args
-    if variant == "stage-io":
-        return _stage_tile(i)
+    if variant.startswith("stage-io"):
+        return _stage_tile(i, VARIANTS[variant][0])
     model, fusion, window, _ = VARIANTS[variant]
     r, t, crs, tiles, grid = (_SURVEY[k] for k in ("rasters", "transform", "crs", "tiles", "grid"))
     tile = tiles[i]
@@ -126,7 +128,7 @@ def _tile(args: tuple[int, str]) -> dict[str, Any]:
     }
 
 
-def _stage_tile(i: int) -> dict[str, Any]:
+def _stage_tile(i: int, model: str) -> dict[str, Any]:
     """One tile through the stage's task function (reads the COGs, writes its outputs)."""
     from pipeline.grid import window_tuple
     from pipeline.stages.segment import segment_tile
@@ -139,7 +141,7 @@ def _stage_tile(i: int) -> dict[str, Any]:
         grid=_SURVEY["grid"].to_dict(),
         padded=window_tuple(tile.padded),
         core=window_tuple(tile.core),
-        params=_SURVEY["stage_params"],
+        params={**_SURVEY["stage_params"], "model": model},
         footprints_path=str(out / f"{i}.geojson"),
         probability_path=str(out / f"{i}.tif"),
         overview_paths=[str(out / f"{i}.ovr{k}.tif") for k in range(1, levels + 1)],
@@ -186,7 +188,7 @@ def _run(pool: Any, variant: str, n_tiles: int) -> tuple[float, list[dict[str, A
     t0 = time.perf_counter()
     jobs = [(i, variant) for i in range(n_tiles)]
     res = pool.map(_tile, jobs, chunksize=1) if pool is not None else [_tile(j) for j in jobs]
-    if variant == "stage-io":
+    if variant.startswith("stage-io"):
         res.append({"profile": _stage_merge(n_tiles), "cpu_s": 0.0, "buildings": 0})
         res[-1].update(rss_mb=0.0, rss0_mb=0.0)
     return time.perf_counter() - t0, res
@@ -289,7 +291,7 @@ def main() -> None:
     grid = WorkingGrid(crs=crs, transform=transform, width=w, height=h)
     tiles = make_tiles(grid, tile_size_m=a.tile_size_m, overlap_m=a.overlap_m)
     _SURVEY.update(rasters=rasters, transform=transform, crs=crs, tiles=tiles, grid=grid)
-    if "stage-io" in a.variants.split(","):
+    if any(v.startswith("stage-io") for v in a.variants.split(",")):
         _prepare_stage(folder, rasters, transform, crs)
     padded_px = sum(int(t.padded.width * t.padded.height) for t in tiles)
     mpx = h * w / 1e6
