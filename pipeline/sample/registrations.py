@@ -5,16 +5,16 @@ twin the pipeline builds from the same survey. Each object's ``id`` says what it
 show, and ``truth/registrations.json`` lists the expected failing check per object, so tests
 and demos can tell a right verdict from a wrong one:
 
-* ``kiosk-open-ground``: a ground object on open ground (expected to pass);
+* ``kiosk-open-ground``: a ground object on open ground (expected not to fail);
 * ``balloon-between-buildings``: airborne, 20 m above the ground in a gap between buildings,
-  seen from a viewpoint 40 m away at eye height (expected to pass);
+  seen from a viewpoint 40 m away at eye height (expected not to fail);
 * ``antenna-on-roof``: roof-mounted on a flat roof, its base at the true roof height
-  (orthometric, the survey's datum; expected to pass);
+  (orthometric, the survey's datum; expected not to fail);
 * ``signboard-inside-building``: a ground object at a building's representative point
   (expected to fail: ``buildings``, penetration);
 * ``bench-floating``: a ground object 1.5 m above the terrain (expected to fail: ``base``);
 * ``stage-three-point``: a ground object registered by three point pairs on open ground
-  (expected to pass).
+  (expected not to fail).
 
 Positions come from the scene's exact geometry (CRS metres), converted to WGS 84 degrees.
 """
@@ -29,7 +29,8 @@ from pyproj import Transformer
 
 from pipeline.sample.scene import Scene
 
-#: Object ids and the check expected to fail (None: expected to pass).
+#: Object ids and the check expected to fail (None: expected not to fail; a warning, e.g.
+#: hidden from a viewpoint, is allowed).
 EXPECTED: dict[str, str | None] = {
     "kiosk-open-ground": None,
     "balloon-between-buildings": None,
