@@ -16,6 +16,7 @@ Conventions
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -102,6 +103,17 @@ def ecef_to_enu_rotation(lon0_deg: float, lat0_deg: float) -> NDArray[np.float64
             [cp * cl, cp * sl, sp],
         ]
     )
+
+
+def proj_search_dirs() -> list[Path]:
+    """PROJ's data directories (pyproj's, then ``PROJ_DATA``), then Debian's /usr/share/proj."""
+    dirs = [pyproj.datadir.get_data_dir(), *os.environ.get("PROJ_DATA", "").split(os.pathsep)]
+    return [Path(d) for d in dirs if d] + [Path("/usr/share/proj")]
+
+
+def find_proj_grid(name: str) -> Path | None:
+    """A grid file by bare name (e.g. ``egm96_15.gtx``) on PROJ's search path, or None."""
+    return next((d / name for d in proj_search_dirs() if (d / name).is_file()), None)
 
 
 @dataclass(frozen=True)

@@ -183,8 +183,8 @@ def place_registrations(
     north, up], ``moved_m`` (3D), ``horizontal_m``, ``proposed`` (lat, lon, ellipsoidal h,
     yaw_deg; three-point objects also their moved ``world_points``) and the ``checks`` there.
     """
-    report = validate_registrations(reg, twin, geoid_grid=geoid_grid)
     ctx = TwinContext.build(twin, geoid_grid or reg.geoid_grid)
+    report = validate_registrations(reg, twin, context=ctx)
     boxes = _boxes(ctx, reg)  # current boxes; a moved object's box is replaced
     out = []
     for obj, rep in zip(reg.objects, report["objects"], strict=True):

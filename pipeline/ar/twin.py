@@ -24,9 +24,7 @@ Conventions
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import struct
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -36,9 +34,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from pipeline.ar.frames import GeoidGrid, LocalENU
+from pipeline.ar.frames import GeoidGrid, LocalENU, find_proj_grid
 from pipeline.ar.twin_dtm import DtmReader
 from pipeline.errors import InputDataError, InputIOError, UserInputError
+from pipeline.io.checksum import sha256_file
 
 TWIN_DIR = "twin"
 INDEX = "index.json"
@@ -320,7 +319,7 @@ class Twin:
             return None
         heights = self.index["heights"]
         name, sha = heights.get("geoid_grid"), heights.get("geoid_grid_sha256")
-        path = self.geoid_override or _find_grid(str(name))
+        path = self.geoid_override or find_proj_grid(str(name))
         if path is None:
             raise UserInputError(
                 f"the twin's heights went through the geoid grid {name!r}, which is not on "
@@ -329,7 +328,7 @@ class Twin:
                 path=self.twin_dir / INDEX,
                 field="heights.geoid_grid",
             )
-        if sha and _sha256(path) != sha:
+        if sha and sha256_file(path) != sha:
             raise UserInputError(
                 f"geoid grid {path} differs from the one the export used (sha256 mismatch)",
                 path=path,
@@ -464,21 +463,3 @@ def _property_ids(gltf: Any, blob: bytes) -> list[str]:
         values[int(a) : int(b)].decode("utf-8")
         for a, b in zip(offsets[:-1], offsets[1:], strict=True)
     ][: int(table["count"])]
-
-
-def _find_grid(name: str) -> Path | None:
-    import pyproj
-
-    dirs = [pyproj.datadir.get_data_dir(), *os.environ.get("PROJ_DATA", "").split(os.pathsep)]
-    for d in [*dirs, "/usr/share/proj"]:
-        if d and (Path(d) / name).is_file():
-            return Path(d) / name
-    return None
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()

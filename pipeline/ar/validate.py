@@ -38,6 +38,7 @@ from pipeline.ar.three_point import RegistrationError, register_points
 
 if TYPE_CHECKING:
     from pipeline.ar.twin import Twin
+    from pipeline.ar.twin_checks import TwinContext
 
 Status = Literal["pass", "warn", "fail", "skipped"]
 _RANK = {"skipped": -1, "pass": 0, "warn": 1, "fail": 2}
@@ -241,7 +242,11 @@ def check_overlaps(objects: list[RegisteredObject], bases: list) -> dict[str, li
 
 
 def validate_registrations(
-    reg: Registrations, twin: Twin | None = None, *, geoid_grid: str | Path | None = None
+    reg: Registrations,
+    twin: Twin | None = None,
+    *,
+    geoid_grid: str | Path | None = None,
+    context: TwinContext | None = None,
 ) -> dict[str, Any]:
     """Run the checks; returns the JSON-ready report ``{"objects": [...], "summary": {...}}``.
 
@@ -254,6 +259,9 @@ def validate_registrations(
     geoid_grid:
         Geoid grid for orthometric registration heights (default: ``reg.geoid_grid``, else
         the grid the twin was exported with).
+    context:
+        An already built :class:`~pipeline.ar.twin_checks.TwinContext` of the twin (its
+        ray-casting scene is the expensive part); used instead of building one from ``twin``.
     """
     per: dict[str, list[Check]] = {}
     bases = []
@@ -267,12 +275,13 @@ def validate_registrations(
         bases.append(_base(obj, fit) if checks[0].status != "fail" else None)
         fits.append(fit)
         per[obj.id] = checks
-    ctx = None
+    ctx = context
     overlap_bases = bases
-    if twin is not None:
+    if ctx is None and twin is not None:
         from pipeline.ar.twin_checks import TwinContext
 
         ctx = TwinContext.build(twin, geoid_grid or reg.geoid_grid)
+    if ctx is not None:
         # With the twin every height can be made ellipsoidal, so objects given with
         # different height_ref values are compared too.
         overlap_bases = [ctx.ellipsoidal_base(b) for b in bases]

@@ -37,6 +37,7 @@ from pipeline.export.params import ExportParams
 from pipeline.export.scheme import TileScheme
 from pipeline.export.tileset import TileContent, build_tileset
 from pipeline.io.atomic import write_bytes_atomic
+from pipeline.io.checksum import sha256_file
 
 LOD13_MIN_COVER = 0.9  # roof parts must cover this share of the footprint, else LoD1.2
 
@@ -416,7 +417,7 @@ def _write(
             in_ecef=heights.in_ecef,
             geoid_model=heights.geoid_model,
             geoid_grid=gpath.name if gpath else None,
-            geoid_grid_sha256=attrs.sha256_file(gpath) if gpath else None,
+            geoid_grid_sha256=sha256_file(gpath) if gpath else None,
         ),
         tile_scheme=TileSchemeInfo(tile_size_m=params.tile_size_m, origin=params.tile_origin),
         buildings_geojson=attrs.fileref(twin, all_path, all_data),

@@ -63,14 +63,6 @@ def fileref(twin: Path, path: Path, data: bytes) -> FileRef:
     )
 
 
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def table(rows, frame, ground, height, roof, roof_type, lod, match, record, flags) -> dict:
     return {
         "id": [str(frame["id"].iloc[i]) for i in rows],

@@ -9,13 +9,11 @@ e.g. ``egm96_15.gtx`` from Debian's proj-data).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-import pyproj
-
+from pipeline.ar.frames import proj_search_dirs
 from pipeline.config import Workflow
 from pipeline.errors import UserInputError
 from pipeline.export import ExportParams, export_twin
@@ -36,8 +34,7 @@ def resolve_grid(grid: Path, base_dir: Path) -> Path:
     """
     candidates = [grid] if grid.is_absolute() else [base_dir / grid]
     if not grid.is_absolute() and len(grid.parts) == 1:
-        dirs = [pyproj.datadir.get_data_dir(), *os.environ.get("PROJ_DATA", "").split(os.pathsep)]
-        candidates += [Path(d) / grid for d in dirs if d] + [Path("/usr/share/proj") / grid]
+        candidates += [d / grid for d in proj_search_dirs()]
     for path in candidates:
         if path.is_file():
             return path.resolve()
