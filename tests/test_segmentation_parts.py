@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import shapely
 from affine import Affine
-from model_cards import card as _card
+from segmentation_doubles import PointwiseSession
+from segmentation_doubles import card as _card
 from shapely.geometry import Polygon, box
 
 from pipeline.segmentation.channels import (
@@ -74,31 +75,16 @@ def test_window_starts_cover_and_hann() -> None:
     assert w.shape == (32, 32) and w.min() > 0 and w[16, 16] == pytest.approx(w.max(), rel=0.02)
 
 
-class _FakeSession:
-    """Logits: building where channel 0 > 0 (one call per batch is recorded)."""
-
-    def __init__(self) -> None:
-        self.calls: list[int] = []
-
-    def get_inputs(self):  # noqa: ANN201
-        class Input:
-            name = "input"
-            shape = ["n", 1, "h", "w"]
-
-        return [Input()]
-
-    def run(self, _out, feed):  # noqa: ANN001, ANN201
-        x = feed["input"]
-        self.calls.append(x.shape[0])
-        s = 2 * x[:, :1] - 1
-        return [np.concatenate([-4 * s, 4 * s], axis=1)]
+def _session() -> PointwiseSession:
+    """Logits +-4 with building where channel 0 > 0.5 (0/1 inputs)."""
+    return PointwiseSession(scale=8.0, shift=-4.0)
 
 
 def test_predict_blends_seamlessly_and_batches() -> None:
     card = _card()
     x = np.zeros((1, 70, 90), np.float32)
     x[0, 10:60, 20:80] = 1.0
-    sess = _FakeSession()
+    sess = _session()
     p = predict(x, np.ones((70, 90), bool), card, sess, batch_windows=4)
     assert p.shape == (2, 70, 90)
     np.testing.assert_allclose(p.sum(0), 1.0, atol=1e-5)
@@ -109,7 +95,7 @@ def test_predict_blends_seamlessly_and_batches() -> None:
 
 
 def test_predict_skips_nodata_windows() -> None:
-    sess = _FakeSession()
+    sess = _session()
     valid = np.zeros((64, 64), bool)
     p = predict(np.zeros((1, 64, 64), np.float32), valid, _card(), sess)
     assert sess.calls == [] and (p == 0).all()
@@ -206,10 +192,10 @@ def test_global_window_grid_makes_overlapping_tiles_agree() -> None:
     full = (rng.random((1, 150, 150)) > 0.5).astype(np.float32)
     card = _card()
     a = predict(
-        full[:, :100, :100], np.ones((100, 100), bool), card, _FakeSession(), origin_px=(1000, 2000)
+        full[:, :100, :100], np.ones((100, 100), bool), card, _session(), origin_px=(1000, 2000)
     )
     b = predict(
-        full[:, 37:, 41:], np.ones((113, 109), bool), card, _FakeSession(), origin_px=(1037, 2041)
+        full[:, 37:, 41:], np.ones((113, 109), bool), card, _session(), origin_px=(1037, 2041)
     )
     # a region whose contributing windows lie inside both stacks
     np.testing.assert_array_equal(a[:, 72:80, 72:80], b[:, 35:43, 31:39])

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from model_cards import card as _card
+from segmentation_doubles import PointwiseSession
+from segmentation_doubles import card as _card
 
 from pipeline.segmentation import load_model
 from pipeline.segmentation.channels import layers_from_rasters, window_layers
@@ -23,25 +24,6 @@ from pipeline.stages.segment import (
     quantise_probability,
     segment_tile_size_m,
 )
-
-
-class _PointwiseSession:
-    """Fully convolutional stand-in: logits from channel 0 pixel by pixel, any window size."""
-
-    def __init__(self) -> None:
-        self.shapes: list[tuple[int, ...]] = []
-
-    def get_inputs(self):  # noqa: ANN201
-        class Input:
-            name = "input"
-            shape = ["n", 1, "h", "w"]
-
-        return [Input()]
-
-    def run(self, _out, feed):  # noqa: ANN001, ANN201
-        x = feed["input"]
-        self.shapes.append(x.shape)
-        return [np.concatenate([-3 * x[:, :1], 3 * x[:, :1]], axis=1)]
 
 
 def test_taper_cross_fades_to_one() -> None:
@@ -71,15 +53,15 @@ def test_large_windows_match_card_windows_for_a_pointwise_model(origin) -> None:
     valid = np.ones((150, 170), bool)
     valid[:20, :30] = False
     card = _card()
-    small = predict(x, valid, card, _PointwiseSession(), origin_px=origin)
-    sess = _PointwiseSession()
+    small = predict(x, valid, card, PointwiseSession(), origin_px=origin)
+    sess = PointwiseSession()
     large = predict(x, valid, card, sess, origin_px=origin, window_px=96)
     assert large.shape == small.shape == (2, 150, 170)
     # nodata pixels may differ (an all-nodata card window is skipped); the stage masks them
     np.testing.assert_allclose(large[:, valid], small[:, valid], atol=1e-5)
     # clipped windows padded to a multiple of 32 only, never to whole windows
     assert all(s[2] % 32 == 0 and s[3] % 32 == 0 and s[2] <= 96 + 31 for s in sess.shapes)
-    one = _PointwiseSession()
+    one = PointwiseSession()
     predict(x, valid, card, one, window_px=1024)
     assert one.shapes == [(1, 1, 160, 192)]
 
