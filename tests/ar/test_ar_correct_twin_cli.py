@@ -7,7 +7,7 @@ import json
 import cv2
 import numpy as np
 import pytest
-from ar.ar_twin_factory import EGM96, build_twin, dtm_H, ellipsoidal, grid_yaw, to_lonlat
+from ar.ar_twin_factory import EGM96, dtm_H, ellipsoidal, grid_yaw, to_lonlat
 
 from pipeline.ar.camera import Intrinsics, rotation_from_ypr
 from pipeline.ar.frames import LocalENU
@@ -37,8 +37,7 @@ def _frame_from_true_pose(tmp_path, out):
     return frame, ypr
 
 
-def test_correct_with_building_mask_and_twin(tmp_path, capsys):
-    out = build_twin(tmp_path)
+def test_correct_with_building_mask_and_twin(out, tmp_path, capsys):
     frame, (yaw, pitch, roll) = _frame_from_true_pose(tmp_path, out)
     lon, lat, h = frame.to_geodetic(np.array([4.0, -3.0, 1.0]))  # GPS 5 m off, 1 m up
     observation = {
@@ -61,8 +60,7 @@ def test_correct_with_building_mask_and_twin(tmp_path, capsys):
     assert res["silhouette"]["mask_iou"] > 0.98
 
 
-def test_mask_without_twin_is_a_user_error(tmp_path, capsys):
-    out = build_twin(tmp_path)
+def test_mask_without_twin_is_a_user_error(out, tmp_path, capsys):
     _frame_from_true_pose(tmp_path, out)
     observation = {
         "camera": {"width": 1920, "height": 1080, "fx": 1500, "fy": 1500, "cx": 959.5,

@@ -7,26 +7,15 @@ import json
 
 import numpy as np
 import pytest
-from ar_twin_factory import EGM96, build_twin, obj
+from ar.ar_twin_factory import EGM96, obj
 
 from pipeline.ar.cli import register
 from pipeline.ar.models import Registrations
 from pipeline.ar.place import place_registrations
-from pipeline.ar.twin import Twin
 from pipeline.ar.validate import validate_registrations
 
 pytestmark = pytest.mark.skipif(not EGM96.is_file(), reason="apt-get install -y proj-data")
 pytest.importorskip("open3d")
-
-
-@pytest.fixture(scope="module")
-def out(tmp_path_factory):
-    return build_twin(tmp_path_factory.mktemp("arplace"))
-
-
-@pytest.fixture(scope="module")
-def twin(out):
-    return Twin.open(out)
 
 
 def _place(twin, objects, **kw):

@@ -10,23 +10,23 @@ import sys
 import numpy as np
 import pyproj
 import pytest
-from ar_twin_factory import BOXES, CRS, EGM96, NODATA_FROM_X, X0, Y0, build_twin, dtm_H, to_lonlat
+from ar.ar_twin_factory import (
+    BOXES,
+    CRS,
+    EGM96,
+    NODATA_FROM_X,
+    X0,
+    Y0,
+    build_twin,
+    dtm_H,
+    to_lonlat,
+)
 
 from pipeline.ar.frames import GeoidGrid, LocalENU
 from pipeline.ar.twin import Twin
 from pipeline.errors import UserInputError
 
 pytestmark = pytest.mark.skipif(not EGM96.is_file(), reason="apt-get install -y proj-data")
-
-
-@pytest.fixture(scope="module")
-def out(tmp_path_factory):
-    return build_twin(tmp_path_factory.mktemp("twinread"))
-
-
-@pytest.fixture(scope="module")
-def twin(out):
-    return Twin.open(out)
 
 
 def test_open_out_or_twin_folder(out, twin):

@@ -10,13 +10,12 @@ import sys
 import numpy as np
 import pyproj
 import pytest
-from ar_twin_factory import (
+from ar.ar_twin_factory import (
     BOXES,
     CRS,
     EGM96,
     X0,
     Y0,
-    build_twin,
     dtm_H,
     ellipsoidal,
     obj,
@@ -26,22 +25,11 @@ from ar_twin_factory import (
 
 from pipeline.ar.cli import register
 from pipeline.ar.models import Registrations
-from pipeline.ar.twin import Twin
 from pipeline.ar.validate import validate_registrations
 from pipeline.errors import UserInputError
 
 pytestmark = pytest.mark.skipif(not EGM96.is_file(), reason="apt-get install -y proj-data")
 pytest.importorskip("open3d")
-
-
-@pytest.fixture(scope="module")
-def out(tmp_path_factory):
-    return build_twin(tmp_path_factory.mktemp("artwin"))
-
-
-@pytest.fixture(scope="module")
-def twin(out):
-    return Twin.open(out)
 
 
 def run(twin, objects):
