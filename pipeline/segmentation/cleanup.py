@@ -11,6 +11,8 @@ material (same sunlit chromaticity, :func:`merge_same_material`) merge again.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 
@@ -197,14 +199,7 @@ def merge_similar_neighbours(
     ``colour`` is (C, H, W) (e.g. red, green, blue 0-255, NaN = nodata). Adjacency is
     4-neighbour; merging is transitive (union-find on the label pairs).
     """
-    if int(labels.max()) < 2:
-        return labels
-    pairs = touching_pairs(labels)
-    if not len(pairs):
-        return labels
-    means = _mean_colours(labels, colour)
-    d = np.linalg.norm(means[pairs[:, 0]] - means[pairs[:, 1]], axis=1)
-    return merge_pairs(labels, pairs[d < max_distance])
+    return _merge_close(labels, lambda lab: _mean_colours(lab, colour), max_distance)
 
 
 def merge_same_material(labels: np.ndarray, rgb: np.ndarray, chroma_max: float) -> np.ndarray:
@@ -217,14 +212,22 @@ def merge_same_material(labels: np.ndarray, rgb: np.ndarray, chroma_max: float) 
     chromaticities differ by less than ``chroma_max`` (Euclidean, 0..1 units; 0.02 chosen on
     validation seeds 1902-1903) are one building. ``rgb`` is (3, H, W), 0-255, NaN = nodata.
     """
+    return _merge_close(labels, lambda lab: _sunlit_chroma(lab, rgb), chroma_max)
+
+
+def _merge_close(
+    labels: np.ndarray, features: Callable[[np.ndarray], np.ndarray], max_distance: float
+) -> np.ndarray:
+    """Merge touching instances whose per-label feature vectors (``features(labels)``, one row
+    per label) are closer than ``max_distance`` (Euclidean)."""
     if int(labels.max()) < 2:
         return labels
     pairs = touching_pairs(labels)
     if not len(pairs):
         return labels
-    chroma = _sunlit_chroma(labels, rgb)
-    d = np.linalg.norm(chroma[pairs[:, 0]] - chroma[pairs[:, 1]], axis=1)
-    return merge_pairs(labels, pairs[d < chroma_max])
+    f = features(labels)
+    d = np.linalg.norm(f[pairs[:, 0]] - f[pairs[:, 1]], axis=1)
+    return merge_pairs(labels, pairs[d < max_distance])
 
 
 def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
