@@ -79,3 +79,44 @@ def test_delft_roof_p90_from_points_matches_3dfier(shared_data) -> None:
     assert inside < dsm_cells
     assert inside <= 0.35  # the 0.2 m target is NOT met with points inside the footprint
     assert like_3dfier <= 0.2  # issue target, under 3dfier's documented point selection
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_delft_point_selection_reproduces_3dfier_ground(shared_data) -> None:
+    """Our point selection is 3dfier's: its ground (p10 of class 2) comes out to the centimetre.
+
+    The reference's ``min-height-surface`` is the 10th percentile of the class-2 points inside
+    the footprint or within 3 m of a vertex. Reproducing it exactly with
+    :func:`roof_point_stats` shows the same points, CRS and vertex rule; so the +0.13 m that
+    remains between our class-6 p90 and its ``measuredHeight`` is not a selection difference.
+    """
+    gpd = pytest.importorskip("geopandas")
+    import json
+
+    from pipeline.heights.points import roof_point_stats
+    from pipeline.pointcloud import scan_point_clouds
+    from pipeline.pointcloud.query import iter_points_in_bbox
+
+    d = shared_data / "delft"
+    survey = scan_point_clouds(sorted(d.glob("*.laz")), crs_override="EPSG:7415")
+    fp = gpd.read_file(d / "bgt_pand.sqlite").set_crs(28992, allow_override=True)
+    city = json.loads((d / "reference_lod1.city.json").read_text())
+    ground_ref = {
+        k: o["attributes"].get("min-height-surface") for k, o in city["CityObjects"].items()
+    }
+    ref = fp["gml_id"].astype(str).map(ground_ref)
+    box = tuple(fp.total_bounds + np.array([-5.0, -5.0, 5.0, 5.0]))
+    ground = roof_point_stats(
+        fp.geometry.values,
+        iter_points_in_bbox(survey, box),
+        classes=(2,),
+        vertex_radius_m=3.0,
+        percentiles=(10.0,),
+    ).percentiles[10.0]
+    diff = np.abs(np.asarray(ground, float) - ref.to_numpy(float))
+    assert np.isfinite(diff).sum() == len(fp)
+    # measured: 99 % within 1 cm, median 0.005 m (numpy's interpolated percentile against
+    # 3dfier's element at floor(0.1 n) of centimetre-truncated heights)
+    assert np.mean(diff < 0.011) >= 0.95
+    assert np.median(diff) <= 0.01
