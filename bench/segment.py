@@ -2,6 +2,7 @@
 
     python bench/segment.py [--seed 1] [--extent-m 400] [--tile-size-m 200] [--overlap-m 32]
                             [--workers 2] [--repeat 3] [--variants fp32,int8,rule,legacy,stage-io]
+                            [--inputs cog|sample] [--compression deflate|zstd|lzw]
 
 Runs the segment stage's per-tile work (padded tile -> :func:`segment_window` ->
 :func:`footprints_from_mask`, as :func:`pipeline.segmentation.tiles.segment_arrays` and the
@@ -23,7 +24,11 @@ windows, one process with 2 onnxruntime threads: the stage's old set-up), ``stag
 stage's own ``segment_tile`` task: COG window reads, GeoJSON + uint8 probability GeoTIFF and
 overview-pyramid writes, then its merge and probability-COG tasks in the main process, serially
 as in the stage; ``stage-io-int8`` the same with the int8 model). Only the ``stage-io``
-variants include I/O.
+variants include I/O. They read the survey as working COGs written by the ingest stage's own
+mosaic task (``--inputs cog``, codec ``--compression``, default the ingest stage's default;
+cached beside the survey, keyed by codec, predictors and block size) or the sample's tiled
+GeoTIFFs (``--inputs sample``, what this bench read before 2026-12-14); their per-step
+profile adds the task's ``read`` and ``write_*`` steps.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ import json
 import multiprocessing as mp
 import os
 import resource
+import shutil
 import statistics
 import time
 from pathlib import Path
@@ -135,7 +141,9 @@ def _stage_tile(i: int, model: str) -> dict[str, Any]:
 
     tile, out = _SURVEY["tiles"][i], _SURVEY["stage_dir"]
     levels = _SURVEY["stage_levels"]
-    c0, t0 = time.process_time(), time.perf_counter()
+    clock = time.thread_time if _SURVEY.get("threads") == 1 else time.perf_counter
+    prof: dict[str, float] = {}
+    c0, t0 = time.process_time(), clock()
     res = segment_tile(
         rasters=_SURVEY["stage_rasters"],
         grid=_SURVEY["grid"].to_dict(),
@@ -145,9 +153,10 @@ def _stage_tile(i: int, model: str) -> dict[str, Any]:
         footprints_path=str(out / f"{i}.geojson"),
         probability_path=str(out / f"{i}.tif"),
         overview_paths=[str(out / f"{i}.ovr{k}.tif") for k in range(1, levels + 1)],
+        profile=prof,
     )
     return {
-        "profile": {"segment_tile": time.perf_counter() - t0},
+        "profile": {"segment_tile": clock() - t0, **prof},
         "cpu_s": time.process_time() - c0,
         "buildings": res["buildings"],
         "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -247,8 +256,39 @@ def bench_variant(variant: str, a: argparse.Namespace, n_tiles: int, mpx: float)
     }
 
 
-def _prepare_stage(folder: Path, rasters: dict, transform: Affine, crs: str) -> None:
-    """Working-grid rasters for the stage's task: the sample's tiled GeoTIFFs plus an nDSM."""
+def _working_cogs(folder: Path, compression: str) -> dict[str, str]:
+    """The survey as the ingest stage writes its working COGs (its own mosaic task), cached."""
+    from pipeline.config import IngestParams
+    from pipeline.io.cog import use_predictor
+    from pipeline.stages.ingest import LAYERS, ingest_mosaic
+
+    # the cache key holds what shapes the decoding cost: codec, predictors, block size
+    params = {"compression": compression, "cog_blocksize_px": IngestParams().cog_blocksize_px}
+    pred = "".join("p" if use_predictor(d, compression) else "n" for d in ("uint8", "float32"))
+    cache = folder / f"working-{compression}-{pred}-{params['cog_blocksize_px']}"
+    sources = {"ortho": "odm_orthophoto.tif", "ndsm": "ndsm.tif", "dsm": "dsm.tif"}
+    out = {}
+    for layer, name in sources.items():
+        path = cache / Path(LAYERS[layer][0]).name
+        if not path.exists():
+            cache.mkdir(exist_ok=True)
+            g = _SURVEY["grid"]
+            ingest_mosaic(
+                layer=layer,
+                chunks=[(str(folder / name), (0, 0, g.width, g.height))],
+                grid=g.to_dict(),
+                out_path=str(path),
+                params=params,
+            )
+        out[layer] = str(path)
+    return out
+
+
+def _prepare_stage(
+    folder: Path, rasters: dict, transform: Affine, crs: str, inputs: str, compression: str
+) -> None:
+    """Working-grid rasters for the stage's task: ingest-like working COGs (``inputs`` "cog")
+    or the sample's own tiled GeoTIFFs plus an nDSM ("sample", the bench before 2026-12-14)."""
     import tempfile
 
     from pipeline.config import SegmentStageParams
@@ -259,11 +299,14 @@ def _prepare_stage(folder: Path, rasters: dict, transform: Affine, crs: str) -> 
     ndsm = folder / "ndsm.tif"
     if not ndsm.exists():
         write_geotiff(ndsm, rasters["ndsm"][None], crs_wkt=crs, transform=transform, nodata=-9999.0)
-    _SURVEY["stage_rasters"] = {
-        "ortho": str(folder / "odm_orthophoto.tif"),
-        "ndsm": str(ndsm),
-        "dsm": str(folder / "dsm.tif"),
-    }
+    if inputs == "cog":
+        _SURVEY["stage_rasters"] = _working_cogs(folder, compression)
+    else:
+        _SURVEY["stage_rasters"] = {
+            "ortho": str(folder / "odm_orthophoto.tif"),
+            "ndsm": str(ndsm),
+            "dsm": str(folder / "dsm.tif"),
+        }
     _SURVEY["stage_params"] = SegmentStageParams().model_dump(mode="json")
     cores = [window_tuple(t.core) for t in _SURVEY["tiles"]]
     _SURVEY["stage_levels"] = pyramid_levels(_SURVEY["grid"], cores)  # as the stage plans it
@@ -281,6 +324,18 @@ def main() -> None:
     ap.add_argument("--variants", default="fp32,int8,rule,legacy,stage-io")
     ap.add_argument("--cache", type=Path, default=Path("/tmp/twin-bench-segment"))
     ap.add_argument("--repeat", type=int, default=3, help="timed runs after one warm-up")
+    ap.add_argument(
+        "--inputs",
+        choices=("cog", "sample"),
+        default="cog",
+        help="stage-io reads: working COGs as ingest writes them, or the sample's GeoTIFFs",
+    )
+    ap.add_argument(
+        "--compression",
+        default=None,
+        choices=("deflate", "zstd", "lzw"),
+        help="codec of the working COGs (default: the ingest stage's default)",
+    )
     a = ap.parse_args()
 
     folder = a.cache / f"seed{a.seed}_{a.extent_m:g}m"
@@ -291,8 +346,14 @@ def main() -> None:
     grid = WorkingGrid(crs=crs, transform=transform, width=w, height=h)
     tiles = make_tiles(grid, tile_size_m=a.tile_size_m, overlap_m=a.overlap_m)
     _SURVEY.update(rasters=rasters, transform=transform, crs=crs, tiles=tiles, grid=grid)
+    if a.compression is None:
+        # imported after the survey is loaded: pipeline.config's imports (~60 MB) would
+        # otherwise raise the main process's peak RSS during the load
+        from pipeline.config import IngestParams
+
+        a.compression = IngestParams().compression
     if any(v.startswith("stage-io") for v in a.variants.split(",")):
-        _prepare_stage(folder, rasters, transform, crs)
+        _prepare_stage(folder, rasters, transform, crs, a.inputs, a.compression)
     padded_px = sum(int(t.padded.width * t.padded.height) for t in tiles)
     mpx = h * w / 1e6
     out = {
@@ -304,6 +365,7 @@ def main() -> None:
         "overlap_m": a.overlap_m,
         "cores": a.cores,
         "repeat": a.repeat,
+        "stage_inputs": f"working COGs, {a.compression}" if a.inputs == "cog" else "sample",
         "peak_rss_main_after_loading_mb": round(
             resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         ),
@@ -315,6 +377,8 @@ def main() -> None:
         out["variants"].append(bench_variant(v, a, len(tiles), mpx))
         print(json.dumps(out["variants"][-1]), flush=True)
     out["peak_rss_main_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    if "stage_dir" in _SURVEY:  # the stage task's outputs (~20 MB a run)
+        shutil.rmtree(_SURVEY["stage_dir"], ignore_errors=True)
     print(json.dumps(out, indent=1))
 
 

@@ -26,7 +26,7 @@ import rasterio
 import shapely
 from rasterio.features import rasterize
 
-from pipeline.evaluation import evaluate, footprints_from_class_raster
+from pipeline.evaluation import evaluate, footprints_from_class_raster, object_errors
 from pipeline.sample import generate_sample
 from pipeline.segmentation import SegmentParams, load_model
 from pipeline.segmentation.tiles import segment_arrays
@@ -98,6 +98,32 @@ def bgt_valid(truth: gpd.GeoDataFrame, valid: tuple) -> tuple:
     return mask & inside, transform
 
 
+def _diagnose(  # noqa: ANN001
+    gdf, truth, tmask: np.ndarray, tt, valid: tuple, classes: np.ndarray, mmu_m2: float
+) -> dict:
+    """Where the errors are: object F1 at the product's minimum mapping unit (objects below
+    ``min_area_m2`` left out on both sides: the pipeline drops them by design, and class-6
+    components that small are label fragments), unmatched objects by kind
+    (:func:`object_errors`), and the lidar class under the false-positive pixels."""
+    rep = evaluate(gdf, truth, truth_mask=(tmask, tt), valid=valid, min_area_m2=mmu_m2)
+    keep = lambda g: np.asarray(g.geometry.values, dtype=object)  # noqa: E731
+    err = object_errors(keep(gdf), keep(truth), min_area_m2=mmu_m2)
+    pm = (
+        rasterize([(g, 1) for g in gdf.geometry], out_shape=tmask.shape, transform=tt).astype(bool)
+        if len(gdf)
+        else np.zeros(tmask.shape, bool)
+    )
+    fp = pm & ~tmask & valid[0]
+    cls, n = np.unique(classes[fp], return_counts=True)
+    return {
+        f"f1_mmu{mmu_m2:g}": round(rep.objects.f1, 4),
+        f"n_mmu{mmu_m2:g}": f"{rep.objects.n_predicted}/{rep.objects.n_truth}",
+        "fn_truth": {k: len(v) for k, v in err["truth"].items() if v},
+        "fp_pred": {k: len(v) for k, v in err["predicted"].items() if v},
+        "fp_px_by_class": {int(c): int(k) for c, k in zip(cls, n, strict=True)},
+    }
+
+
 def real(a: argparse.Namespace) -> list[dict]:
     rows = []
     cases = []
@@ -110,6 +136,8 @@ def real(a: argparse.Namespace) -> list[dict]:
         with rasterio.open(out / "rasters" / "ndsm.tif") as src:
             valid = (src.read_masks(1) > 0, src.transform)
         tg, tmask, tt = footprints_from_class_raster(out / "rasters" / "classes.tif")
+        with rasterio.open(out / "rasters" / "classes.tif") as src:
+            classes = src.read(1)
         modes = ["fused", "model", "rule"] if "ortho" in r else ["rule"]
         runs = [(m, "ndsm-rule" if m == "rule" else a.model, {}) for m in modes]
         runs += [("rule", "ndsm-rule", {"split_step_rule_m": 0.5})]  # building parts
@@ -123,6 +151,7 @@ def real(a: argparse.Namespace) -> list[dict]:
             tag = f"{name} {card.source} {mode}" + "".join(f" {k}={v}" for k, v in extra.items())
             rep = evaluate(gdf, tg, truth_mask=(tmask, tt), valid=valid)
             rows.append(_row(rep, f"{tag} vs class-6"))
+            rows[-1].update(_diagnose(gdf, tg, tmask, tt, valid, classes, params.min_area_m2))
             print(json.dumps(rows[-1]), flush=True)
             if vector_truth is not None:
                 truth = gpd.read_file(vector_truth)

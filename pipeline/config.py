@@ -148,7 +148,12 @@ class IngestParams(StrictModel):
     imagery_resampling: Literal["auto", "nearest", "average", "bilinear"] = Field(
         "auto", description="auto: average when downsampling by more than 1.5x, else nearest."
     )
-    compression: Literal["deflate", "zstd", "lzw"] = "deflate"
+    compression: Literal["deflate", "zstd", "lzw"] = Field(
+        "zstd",
+        description="Codec of the working COGs. zstd decodes about twice as fast as deflate "
+        "(GDAL >= 2.3 built with libzstd: QGIS, conda-forge, Debian); deflate for readers "
+        "without zstd.",
+    )
     cog_blocksize_px: int = Field(512, ge=128, le=4096)
     point_cloud: PointCloudParams = Field(
         default_factory=PointCloudParams,

@@ -19,6 +19,7 @@ from pipeline.evaluation import (
     evaluate,
     evaluate_output,
     match_footprints,
+    object_errors,
     write_report,
 )
 
@@ -124,3 +125,35 @@ def test_min_area_filters_objects_not_pixels() -> None:
     rep = evaluate(pred, truth, gsd_m=0.1, min_area_m2=5)
     assert rep.objects.n_truth == 1 and rep.objects.f1 == 1.0
     assert rep.pixel.iou == pytest.approx(100 / 104, abs=1e-3) and rep.notes
+
+
+def test_object_errors_puts_each_unmatched_footprint_in_one_category() -> None:
+    truth = np.array(
+        [
+            box(0, 0, 10, 10),  # matched
+            box(20, 0, 40, 10),  # split in two predictions
+            box(50, 0, 60, 10),  # with 62-72 merged into one prediction
+            box(62, 0, 72, 10),
+            box(80, 0, 90, 10),  # missed
+            box(100, 0, 101, 1),  # below the mapping unit: ignored
+        ],
+        dtype=object,
+    )
+    pred = np.array(
+        [
+            box(0, 0, 10, 10),
+            box(20, 0, 29, 10),  # IoU 0.45 each
+            box(31, 0, 40, 10),
+            box(50, 0, 72, 10),
+            box(0, 50, 10, 60),  # off truth
+        ],
+        dtype=object,
+    )
+    e = object_errors(pred, truth, min_area_m2=5.0)
+    t, p = e["truth"], e["predicted"]
+    assert t["split"] == [200.0] and t["merged"] == [100.0, 100.0] and t["missed"] == [100.0]
+    assert t["other"] == []
+    assert p["fragment"] == [90.0, 90.0] and p["spans_truths"] == [220.0]
+    assert p["off_truth"] == [100.0] and p["other"] == []
+    # without the mapping unit the 1 m2 truth counts as missed
+    assert object_errors(pred, truth)["truth"]["missed"] == [100.0, 1.0]

@@ -5,9 +5,12 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.segmentation.cleanup import (
+    chroma_edges,
     label_instances,
     merge_building_parts,
     merge_same_material,
+    pitched_parts,
+    split_on_colour_edges,
     touching_pairs,
 )
 from pipeline.segmentation.fusion import model_grid_gates
@@ -94,3 +97,64 @@ def test_fused_mode_keeps_green_roofs_rule_does_not() -> None:
     assert g is not None and float(g.max()) < 0.5
     g = model_grid_gates(layers, params.model_copy(update={"exg_in_fused": True}), rule=False)
     assert g is not None and float(g.max()) < 0.5
+
+
+COLOUR_SPLIT = SegmentParams(split_chroma_step=0.08)
+
+
+def test_terraced_pair_of_one_height_is_cut_on_the_colour_edge() -> None:
+    # no step: only the roof colour tells the neighbours apart
+    layers = _block((6.0, 6.0), ((150, 60, 50), (70, 80, 120)))
+    assert _n(_instances(layers, SegmentParams())) == 1
+    mask = layers["ndsm"] > 2.0
+    lab = label_instances(mask, GSD, interior=mask)
+    lab = merge_building_parts(lab, layers, COLOUR_SPLIT, gsd_m=GSD)
+    assert _n(lab) == 2
+    assert len(np.unique(lab[8:48, 10:50])) == 1 and len(np.unique(lab[8:48, 54:94])) == 1
+    assert lab[20, 20] != lab[20, 80]
+
+
+def test_colour_split_ignores_shadows_and_rooftop_units() -> None:
+    layers = _block((6.0, 6.0), ((150, 60, 50), (150, 60, 50)))
+    rgb = np.stack([layers[c] for c in ("red", "green", "blue")])
+    # a cast shadow (38 % light, bluish sky tint) over a third of the roof, and a grey unit
+    rgb[:, 8:48, 8:40] *= 0.38 * np.array([0.92, 0.97, 1.08], np.float32)[:, None, None]
+    rgb[:, 20:28, 60:68] = 190.0
+    layers.update(red=rgb[0], green=rgb[1], blue=rgb[2])
+    assert chroma_edges(rgb, 0.08)[20:28, 58:70].any()  # the unit's outline is an edge
+    assert not chroma_edges(rgb, 0.08)[12:44, 36:44].any()  # the shadow's is not
+    mask = layers["ndsm"] > 2.0
+    lab = split_on_colour_edges(mask.astype(np.int32), rgb, GSD, 0.08, 15.0)
+    assert _n(lab) == 1
+
+
+def test_colour_split_never_joins_two_labels() -> None:
+    labels = np.zeros((40, 80), np.int32)
+    labels[5:35, 5:40], labels[5:35, 40:75] = 1, 2
+    rgb = np.full((3, 40, 80), 120.0, np.float32)
+    rgb[:, 5:35, 25:60] = np.array([60, 90, 160], np.float32)[:, None, None]
+    out = split_on_colour_edges(labels, rgb, GSD, 0.08, 15.0)
+    for lab in (1, 2):
+        assert len(np.unique(out[labels == lab])) == 2  # each cut at its colour edge
+    assert not np.intersect1d(out[labels == 1], out[labels == 2]).size
+
+
+def test_a_gable_never_remerges_with_a_flat_block_of_its_colour() -> None:
+    # a 9 m flat block against a gable (eaves 4 m, ridge 7 m along the row): one material
+    layers = _block((9.0, 4.0), ((120, 118, 112), (120, 118, 112)))
+    nd = layers["ndsm"]
+    rows = np.arange(nd.shape[0], dtype=np.float32)
+    ridge = 4.0 + 3.0 * (1.0 - np.abs(rows - 27.5) / 20.0)  # 40 px deep: 0.6 m/m slopes
+    nd[8:48, 52:96] = ridge[8:48, None]
+    mask = nd > 2.0
+    lab = label_instances(mask, GSD, interior=mask, ndsm=nd, step_m=0.5)
+    assert _n(lab) >= 2
+    assert pitched_parts(lab, nd, GSD, 0.25)[[lab[28, 20], lab[20, 70]]].tolist() == [0, 1]
+    assert _n(merge_building_parts(lab, layers, SegmentParams(merge_pitch_slope=None))) == 1
+    out = merge_building_parts(lab, layers, SegmentParams(), gsd_m=GSD)
+    assert out[28, 20] != out[20, 70]
+    # the level parts of a multi-level block (both flat) still merge
+    flat = _block((9.0, 4.0), ((120, 118, 112), (120, 118, 112)))
+    m2 = flat["ndsm"] > 2.0
+    lab2 = label_instances(m2, GSD, interior=m2, ndsm=flat["ndsm"], step_m=0.5)
+    assert _n(merge_building_parts(lab2, flat, SegmentParams(), gsd_m=GSD)) == 1

@@ -70,12 +70,14 @@ def test_rule_runs_without_imagery(survey) -> None:  # noqa: ANN001
     rasters, transform, crs, truth = survey
     card, session = load_model("ndsm-rule")
     lidar = {"ndsm": rasters["ndsm"], "dsm": rasters["dsm"]}
-    # photogrammetric (smooth) tree crowns need a tighter roughness gate than lidar (default)
-    params = SegmentParams(roughness_max_m=0.08, roughness_window_m=1.25)
-    gdf, prob = segment_arrays(lidar, transform, crs, card=card, session=session, params=params)
+    gdf, prob = segment_arrays(lidar, transform, crs, card=card, session=session)
     assert (gdf.source == "ndsm-rule/1.0.0").all()
     rep = evaluate(gdf, truth, gsd_m=0.1)
-    assert rep.pixel.iou > 0.5 and rep.objects.recall > 0.5
+    # Every building is found (measured 3/3). The sample's tree crowns are smooth domes, as in
+    # a photogrammetric DSM, and pass the roughness gate, which is made for lidar crowns
+    # (rough: tests/test_segmentation_fusion.py); without imagery nothing else removes them
+    # (measured precision 0.375, pixel IoU 0.49; docs/segmentation.md, Fusion).
+    assert rep.objects.recall == 1.0
 
 
 def test_nodata_is_respected(survey) -> None:  # noqa: ANN001

@@ -84,9 +84,10 @@ def test_delft_without_imagery_falls_back_and_finds_large_buildings(delft: dict)
     gdf = delft["gdf"]
     assert gdf["id"].is_unique and (gdf["area_m2"] >= 15.0).all()
     rep = evaluate(gdf, delft["truth"], truth_mask=delft["truth_mask"], valid=delft["valid"])
-    # every class-6 building over 50 m2 is detected (measured 26/26), pixel IoU measured 0.79
+    # every class-6 building over 50 m2 is detected (measured 26/26); pixel IoU measured 0.88
+    # (0.79 with the mean-stencil roughness on the upsampled grid, which ate walls and steps)
     assert rep.large.n >= 20 and rep.large.detected == rep.large.n, rep.large
-    assert rep.pixel.iou >= 0.75, rep.pixel
+    assert rep.pixel.iou >= 0.85, rep.pixel
 
 
 def test_delft_ids_are_stable_on_rerun(delft: dict) -> None:
@@ -94,7 +95,9 @@ def test_delft_ids_are_stable_on_rerun(delft: dict) -> None:
     assert sorted(again["id"]) == sorted(delft["gdf"]["id"])
 
 
-@pytest.mark.xfail(strict=True, reason="issue target object F1 >= 0.90 vs class 6 not met (0.46)")
+@pytest.mark.xfail(
+    strict=True, reason="issue target object F1 >= 0.90 vs class 6 not met (0.62; 0.82 >= 15 m2)"
+)
 def test_delft_object_f1_target_class6(delft: dict) -> None:
     from pipeline.evaluation import evaluate
 
@@ -182,6 +185,9 @@ def montpellier(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     card, gdf, _ = _segment(rasters, transform, crs)
     truth, mask, tt = _class6_truth(r.classes, transform, crs, tmp_path_factory.mktemp("m"))
     return {
+        "rasters": rasters,
+        "transform": transform,
+        "crs": crs,
         "card": card,
         "gdf": gdf,
         "truth": truth,
@@ -199,10 +205,34 @@ def test_montpellier_rgb_path_finds_every_building_over_50m2(montpellier: dict) 
     assert rep.large.n >= 1 and rep.large.detected == rep.large.n, rep.large  # issue target
 
 
-@pytest.mark.xfail(strict=True, reason="issue target pixel IoU >= 0.85 not met (about 0.5)")
+def test_montpellier_rgb_path_roughness_gate_removes_tree_crowns(montpellier: dict) -> None:
+    """The RGB model calls real tree crowns buildings; the fused roughness gate, on the 0.5 m
+    nDSM samples, removes most of them: pixel IoU measured 0.66-0.67 (0.475 without the gate)."""
+    from pipeline.evaluation import evaluate
+
+    m = montpellier
+    rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
+    assert rep.pixel.iou >= 0.62 and rep.pixel.recall >= 0.95, rep.pixel
+
+
+@pytest.mark.xfail(strict=True, reason="issue target pixel IoU >= 0.85 not met (0.67)")
 def test_montpellier_pixel_iou_target(montpellier: dict) -> None:
     from pipeline.evaluation import evaluate
 
     m = montpellier
     rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
     assert rep.pixel.iou >= 0.85
+
+
+@pytest.mark.xfail(strict=True, reason="issue target object F1 >= 0.90 not met (0.14, rule)")
+def test_montpellier_ndsm_path_object_f1_target(montpellier: dict) -> None:
+    from pipeline.evaluation import evaluate
+    from pipeline.segmentation import load_model
+    from pipeline.segmentation.tiles import segment_arrays
+
+    m = montpellier
+    rasters = {k: v for k, v in m["rasters"].items() if k != "ortho"}
+    card, session = load_model("ndsm-rule")
+    gdf, _ = segment_arrays(rasters, m["transform"], m["crs"], card=card, session=session)
+    rep = evaluate(gdf, m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
+    assert rep.objects.f1 >= 0.90

@@ -151,6 +151,7 @@ def test_quantise_probability_uint8_scale_and_nodata() -> None:
     q = quantise_probability(p)
     assert q.dtype == np.uint8
     assert q.tolist() == [0, 254, 127, 0, 1, PROBABILITY_NODATA, 0, 254]
+    assert quantise_probability(np.array([np.inf, -np.inf], np.float32)).tolist() == [254, 0]
     grid = np.linspace(0, 1, 10001, dtype=np.float32)
     err = np.abs(quantise_probability(grid) * PROBABILITY_SCALE - grid)
     assert err.max() <= 0.5 / PROBABILITY_LEVELS + 1e-6
@@ -209,6 +210,17 @@ def test_halve_probability_equals_the_overview_builder(shape) -> None:  # noqa: 
     np.testing.assert_array_equal(halve_probability(level), expected)
 
 
+@pytest.mark.parametrize("shape", [(64, 64), (7, 9), (1, 2)])
+def test_halve_probability_without_nodata_equals_the_overview_builder(shape) -> None:  # noqa: ANN001
+    from pipeline.io.overviews import downsample2
+
+    rng = np.random.default_rng(sum(shape))
+    level = rng.integers(0, 255, (1, *shape), dtype=np.uint8)  # 0-254: no nodata
+    level[0, 0, :2] = (1, 2)  # sums of exact halves (rint rounds them to even)
+    expected = downsample2(level, nodata=PROBABILITY_NODATA, alpha=False, resample="average")
+    np.testing.assert_array_equal(halve_probability(level), expected)
+
+
 def test_probability_pyramids_from_tiles_give_the_same_cog(tmp_path) -> None:  # noqa: ANN001
     import rasterio
     from affine import Affine
@@ -246,3 +258,95 @@ def test_probability_pyramids_from_tiles_give_the_same_cog(tmp_path) -> None:  #
     with rasterio.open(given) as src:
         assert src.overviews(1) == [2, 4]
     assert built.read_bytes() == given.read_bytes()
+
+
+@pytest.mark.parametrize(
+    ("dtype", "compression", "tag"),
+    [("float32", "zstd", None), ("float32", "deflate", "3"), ("uint8", "zstd", "2")],
+)
+def test_working_cog_predictor_by_codec(tmp_path, dtype, compression, tag) -> None:  # noqa: ANN001
+    import rasterio
+    from affine import Affine
+
+    from pipeline.grid import WorkingGrid
+    from pipeline.io.cog import mosaic_to_cog, use_predictor, write_geotiff
+
+    assert use_predictor(dtype, compression) is (tag is not None)
+    rng = np.random.default_rng(3)
+    data = (rng.random((1, 96, 80)) * 200).astype(dtype)
+    transform = Affine(0.5, 0, 1000.0, 0, -0.5, 2000.0)
+    write_geotiff(tmp_path / "c.tif", data, crs_wkt="EPSG:32631", transform=transform, nodata=0)
+    grid = WorkingGrid(crs="EPSG:32631", transform=transform, width=80, height=96)
+    out = tmp_path / "out.tif"
+    mosaic_to_cog(
+        [(tmp_path / "c.tif", (0, 0, 80, 96))],
+        out,
+        grid=grid,
+        dtype=dtype,
+        bands=1,
+        nodata=0,
+        compression=compression,
+        blocksize=128,
+    )
+    with rasterio.open(out) as src:
+        assert src.tags(ns="IMAGE_STRUCTURE").get("PREDICTOR") == tag
+        assert src.compression.name == compression
+        np.testing.assert_array_equal(src.read(), data)  # lossless either way
+
+
+def test_stage_tile_same_outputs_from_deflate_and_zstd_working_cogs(tmp_path) -> None:  # noqa: ANN001
+    """The working COGs' codec (zstd, no float predictor) is lossless: the segment stage's tile
+    task writes the same footprints and probability; its ``profile`` holds the task's steps."""
+    import rasterio
+
+    from pipeline.config import SegmentStageParams
+    from pipeline.grid import WorkingGrid, make_tiles, window_tuple
+    from pipeline.io.cog import write_geotiff
+    from pipeline.sample import generate_sample
+    from pipeline.segmentation.train.data import read_survey
+    from pipeline.stages.ingest import ingest_mosaic
+    from pipeline.stages.segment import segment_tile
+
+    survey = tmp_path / "s"
+    generate_sample(survey, seed=3, extent_m=90.0, gsd_m=0.1)
+    rasters, transform, crs = read_survey(survey)
+    h, w = rasters["ndsm"].shape
+    grid = WorkingGrid(crs=crs, transform=transform, width=w, height=h)
+    write_geotiff(
+        survey / "ndsm.tif", rasters["ndsm"][None], crs_wkt=crs, transform=transform, nodata=-9999
+    )
+    tile = make_tiles(grid, tile_size_m=100.0, overlap_m=10.0)[0]  # the whole survey
+    sources = {"ortho": "odm_orthophoto.tif", "ndsm": "ndsm.tif"}
+    outputs = {}
+    for codec in ("deflate", "zstd"):
+        cogs = {}
+        for layer, name in sources.items():
+            cogs[layer] = str(tmp_path / f"{layer}-{codec}.tif")
+            ingest_mosaic(
+                layer=layer,
+                chunks=[(str(survey / name), (0, 0, w, h))],
+                grid=grid.to_dict(),
+                out_path=cogs[layer],
+                params={"compression": codec, "cog_blocksize_px": 256},
+            )
+        profile: dict[str, float] = {}
+        res = segment_tile(
+            rasters=cogs,
+            grid=grid.to_dict(),
+            padded=window_tuple(tile.padded),
+            core=window_tuple(tile.core),
+            params=SegmentStageParams().model_dump(mode="json"),
+            footprints_path=str(tmp_path / f"{codec}.geojson"),
+            probability_path=str(tmp_path / f"{codec}.tif"),
+            profile=profile,
+        )
+        assert {"read", "model", "vectorise", "write_footprints", "write_probability"} <= set(
+            profile
+        )
+        assert all(v >= 0 for v in profile.values())
+        with rasterio.open(tmp_path / f"{codec}.tif") as src:
+            outputs[codec] = (res, (tmp_path / f"{codec}.geojson").read_bytes(), src.read())
+    (res_d, geo_d, prob_d), (res_z, geo_z, prob_z) = outputs["deflate"], outputs["zstd"]
+    assert res_d == res_z and res_d["buildings"] > 0
+    assert geo_d == geo_z
+    np.testing.assert_array_equal(prob_d, prob_z)

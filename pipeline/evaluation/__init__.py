@@ -1,5 +1,6 @@
 """Evaluation of building footprints: ``twin eval OUT --truth FILE``."""
 
+from pipeline.evaluation.breakdown import object_errors
 from pipeline.evaluation.metrics import (
     boundary_distances,
     evaluate,
@@ -17,6 +18,7 @@ __all__ = [
     "evaluate_output",
     "footprints_from_class_raster",
     "match_footprints",
+    "object_errors",
     "read_footprints",
     "write_report",
 ]

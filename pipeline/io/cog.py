@@ -21,6 +21,17 @@ GDAL_ENV = {"GDAL_CACHEMAX": 64, "GDAL_NUM_THREADS": 1, "GDAL_MAX_DATASET_POOL_S
 _GDAL_TYPES = {"uint8": "Byte", "float32": "Float32", "uint16": "UInt16", "int16": "Int16"}
 
 
+def use_predictor(dtype: str, compression: str) -> bool:
+    """Whether a COG of ``dtype`` under ``compression`` gets a TIFF predictor.
+
+    Integers always (horizontal differencing: imagery a fifth smaller, decoded as fast).
+    Floats only without zstd: GDAL's floating-point predictor makes a zstd nDSM 9 % smaller
+    but its decoding 1.6x slower (the segment stage's window reads of a 400 m survey at
+    0.1 m: 0.24 vs 0.15 CPU s), and every tile of the later stages decodes the working COGs.
+    """
+    return not dtype.startswith("float") or compression.lower() != "zstd"
+
+
 def write_geotiff(
     path: Path,
     data: np.ndarray,
@@ -125,6 +136,8 @@ def mosaic_to_cog(
     scale: float | None = None,
     offset: float | None = None,
     overview_chunks: Sequence[Sequence[tuple[Path, tuple[int, int, int, int]]]] | None = None,
+    compression_level: int | None = None,
+    predictor: bool | None = None,
 ) -> None:
     """Assemble non-overlapping chunk GeoTIFFs into one COG at ``out_path``, atomically.
 
@@ -139,6 +152,8 @@ def mosaic_to_cog(
     as :func:`~pipeline.io.overviews.level_sizes` with ``min_px=blocksize``), chunk files of that
     level already downsampled as :func:`~pipeline.io.overviews.build_level` would, with windows
     in that level's pixels: workers that hold a chunk in memory build its pyramid in parallel.
+    ``compression_level`` (None = GDAL's default) and ``predictor`` (None =
+    :func:`use_predictor`) tune the codec.
     """
     width, height = grid.width, grid.height
     common = dict(
@@ -182,16 +197,20 @@ def mosaic_to_cog(
                 vrt.write_text(
                     _vrt_xml(chunks, width=width, height=height, overviews=levels, **common)
                 )
+                if predictor is None:
+                    predictor = use_predictor(dtype, compression)
+                level_option = {} if compression_level is None else {"LEVEL": compression_level}
                 rasterio.shutil.copy(
                     vrt,
                     tmp,
                     driver="COG",
                     COMPRESS=compression.upper(),
-                    PREDICTOR="YES",
+                    PREDICTOR="YES" if predictor else "NO",
                     BLOCKSIZE=blocksize,
                     OVERVIEWS="FORCE_USE_EXISTING",
                     BIGTIFF="IF_SAFER",
                     NUM_THREADS=1,
+                    **level_option,
                 )
         finally:
             for p in (base, vrt, *levels):

@@ -1,7 +1,8 @@
 # The documented nDSM-only rule (no graph): surveys without imagery (lidar without colour).
-# building probability = sigmoid((ndsm - min_height_m) / height_softness_m)
+# building probability = clip((ndsm - min_height_m) / (2 * height_softness_m) + 0.5, 0, 1)
 #                      * (1 - sigmoid((roughness - roughness_max_m) / (roughness_max_m / 4)))
-# computed on a 0.25 m grid, then clean-up and nDSM-step splitting (SegmentParams).
+# roughness = windowed median of |ndsm - 3x3 median| on the coarser of the working grid and
+# this card's 0.25 m grid (pipeline/segmentation/fusion.py); then clean-up (SegmentParams).
 name: ndsm-rule
 version: 1.0.0
 kind: rule

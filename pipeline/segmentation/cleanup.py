@@ -6,7 +6,10 @@ stay), components below ``min_area_m2`` dropped. Touching buildings are split on
 mask minus the model's edge class (``interior``) and minus nDSM steps (``split_step``); every
 mask pixel then joins the seed that reaches it first by 3x3 growth inside the mask. The step
 split also cuts multi-level roofs at their level changes, so touching parts of one roof
-material (same sunlit chromaticity, :func:`merge_same_material`) merge again.
+material (same sunlit chromaticity, :func:`merge_same_material`) merge again, unless one is
+pitched and the other flat (:func:`pitched_parts`: one roof, one form). With imagery,
+instances are first cut along roof-colour edges too (:func:`split_on_colour_edges`: a terraced
+neighbour of another material at the same height).
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from collections.abc import Callable
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from pipeline.segmentation.params import SegmentParams
 
@@ -119,10 +123,11 @@ def label_instances(
     rest = mask & (out == 0)
     out[rest] = cc[rest] + n_s
     # tiny split-off parts join the nearest other label of their component
-    labels, counts = np.unique(out[out > 0], return_counts=True)
-    tiny = labels[counts < min_area_m2 / px_m2]
-    if tiny.size:
-        is_tiny = np.isin(out, tiny)
+    counts = np.bincount(out.ravel())  # a lookup table per label, not a sort (np.unique)
+    tiny = (counts > 0) & (counts < min_area_m2 / px_m2)
+    tiny[0] = False
+    if tiny.any():
+        is_tiny = tiny[out]
         joined = grow_labels(np.where(is_tiny, 0, out), mask, 24)
         out = np.where(is_tiny & (joined > 0), joined, out).astype(np.int32)
     return out
@@ -202,7 +207,12 @@ def merge_similar_neighbours(
     return _merge_close(labels, lambda lab: _mean_colours(lab, colour), max_distance)
 
 
-def merge_same_material(labels: np.ndarray, rgb: np.ndarray, chroma_max: float) -> np.ndarray:
+def merge_same_material(
+    labels: np.ndarray,
+    rgb: np.ndarray,
+    chroma_max: float,
+    pitched: np.ndarray | None = None,
+) -> np.ndarray:
     """Merge touching instances whose roofs have the same chromaticity.
 
     The level parts of one multi-level building share the roof material but differ in
@@ -211,8 +221,133 @@ def merge_same_material(labels: np.ndarray, rgb: np.ndarray, chroma_max: float) 
     chromaticity ``(r, g, b) / (r + g + b)`` is nearly invariant to shading, so parts whose
     chromaticities differ by less than ``chroma_max`` (Euclidean, 0..1 units; 0.02 chosen on
     validation seeds 1902-1903) are one building. ``rgb`` is (3, H, W), 0-255, NaN = nodata.
+
+    ``pitched``: optional (n,) per label from :func:`pitched_parts`; a pitched part never
+    merges with a flat one (one roof, one form: a flat block against a gable is another
+    building), unknown (-1) merges with either.
     """
-    return _merge_close(labels, lambda lab: _sunlit_chroma(lab, rgb), chroma_max)
+    if int(labels.max()) < 2:
+        return labels
+    pairs = touching_pairs(labels)
+    if not len(pairs):
+        return labels
+    f = _sunlit_chroma(labels, rgb)
+    a, b = pairs[:, 0], pairs[:, 1]
+    same = np.linalg.norm(f[a] - f[b], axis=1) < chroma_max
+    if pitched is not None:
+        same &= (pitched[a] == pitched[b]) | (pitched[a] < 0) | (pitched[b] < 0)
+    return merge_pairs(labels, pairs[same])
+
+
+def _label_quantile(
+    labels: np.ndarray, values: np.ndarray, q: float, fill: float = np.nan, n: int = 0
+) -> np.ndarray:
+    """(max(n, labels.max() + 1),) ``q`` quantile of ``values`` over each label's pixels
+    (``labels > 0``), vectorised by one sort; ``fill`` for labels without pixels (and 0)."""
+    n = max(n, int(labels.max()) + 1)
+    idx = np.flatnonzero(labels)
+    lab = labels.ravel()[idx]
+    v = np.asarray(values).ravel()[idx]
+    order = np.lexsort((v, lab))
+    counts = np.bincount(lab, minlength=n)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    out = np.full(n, fill, np.float64)
+    has = counts > 0
+    pick = starts[has] + np.floor(q * (counts[has] - 1)).astype(np.int64)
+    out[has] = v[order][pick]
+    return out
+
+
+def pitched_parts(
+    labels: np.ndarray, ndsm: np.ndarray, gsd_m: float, slope_min: float
+) -> np.ndarray:
+    """(n,) int per label: 1 pitched, 0 flat, -1 unknown (too small to tell).
+
+    A part is pitched when at least three quarters of its interior (2 px in from its outline,
+    away from the blur of steps and walls) slope by ``slope_min`` (m/m) or more: the lower
+    quartile of the slope, so a tree crown or rooftop unit over a flat part stays flat.
+    """
+    z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)
+    gy, gx = np.gradient(z, gsd_m)
+    slope = np.hypot(gx, gy)
+    lab_f = labels.astype(np.float32)
+    k = np.ones((5, 5), np.uint8)
+    interior = (cv2.dilate(lab_f, k) == cv2.erode(lab_f, k)) & (labels > 0)
+    inner = np.where(interior, labels, 0)
+    q25 = _label_quantile(inner, slope, 0.25, n=int(labels.max()) + 1)
+    counts = np.bincount(inner.ravel(), minlength=q25.size)
+    out = np.where(q25 >= slope_min, 1, 0)
+    out[(counts < 20) | ~np.isfinite(q25)] = -1
+    return out
+
+
+def chroma_edges(rgb: np.ndarray, chroma_step: float, min_brightness: float = 90.0) -> np.ndarray:
+    """Pixels next to a chromaticity change of more than ``chroma_step`` (3x3 range, 0..1).
+
+    The range is the Euclidean norm of the per-channel 3x3 ranges of ``(r, g, b) / (r + g +
+    b)`` on the 3x3-smoothed image (pixel noise). Shadows change brightness, and chromaticity
+    only by the sky tint (about 0.04); pixels darker than ``min_brightness`` (r + g + b) or
+    NaN are never edges (their chromaticity is noise).
+    """
+    img = np.nan_to_num(np.asarray(rgb, np.float32), nan=0.0)
+    img = np.stack([cv2.blur(c, (3, 3)) for c in img])
+    bright = img.sum(0)
+    chroma = img / np.maximum(bright, 1e-6)
+    k = np.ones((3, 3), np.uint8)
+    rng2 = sum((cv2.dilate(c, k) - cv2.erode(c, k)) ** 2 for c in chroma)
+    dark = cv2.erode(bright, k) < min_brightness
+    return (rng2 > chroma_step * chroma_step) & ~dark
+
+
+def split_on_colour_edges(
+    labels: np.ndarray, rgb: np.ndarray, gsd_m: float, chroma_step: float, min_area_m2: float
+) -> np.ndarray:
+    """Cut instances along roof-colour edges (:func:`chroma_edges`); never join two labels.
+
+    Seeds are each label's pixels off colour edges and off the label's own border; seeds below
+    a quarter of ``min_area_m2`` are ignored; seeds grow back inside their own label; parts
+    below ``min_area_m2`` (rooftop units, a chimney) rejoin the adjacent parts of their label
+    by regrowth. A label that cannot be covered that way stays whole (never disconnected
+    pieces under one label: the vectoriser keeps one polygon per label).
+    """
+    if int(labels.max()) < 1:
+        return labels
+    px_m2 = gsd_m * gsd_m
+    mask = labels > 0
+    lab_f = labels.astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    border = cv2.dilate(lab_f, k) != cv2.erode(lab_f, k)
+    seeds = mask & ~border & ~chroma_edges(rgb, chroma_step)
+    seeds = remove_small(seeds, max(1, int(round(0.25 * min_area_m2 / px_m2))))
+    n_s, seed_lab, _ = _components(seeds, 4)
+    if n_s <= 2:
+        return labels
+    # each seed belongs to the label under it (seeds avoid label borders: one label each)
+    owner = np.zeros(n_s, np.int64)
+    owner[seed_lab[seeds]] = labels[seeds]
+    n_seeds = np.bincount(owner[1:], minlength=int(labels.max()) + 1)
+    out = np.where(mask, labels + n_s, 0).astype(np.int32)  # unsplit: own id past seed ids
+    boxes = ndimage.find_objects(labels)
+    min_px = min_area_m2 / px_m2
+    for lab_id in np.flatnonzero(n_seeds >= 2):  # the few labels a colour edge cuts
+        sl = boxes[lab_id - 1]
+        own = labels[sl] == lab_id
+        sub = np.where(own & (owner[seed_lab[sl]] == lab_id), seed_lab[sl], 0)
+        parts = grow_labels(sub, own, 12)
+        # small parts and unreached pixels join the adjacent parts of this label (regrown)
+        sizes = np.bincount(parts.ravel(), minlength=n_s)
+        small = sizes < min_px
+        small[0] = True
+        parts = grow_labels(np.where(small[parts], 0, parts), own, 64)
+        if (parts[own] == 0).any() or len(np.unique(parts[own])) < 2:
+            continue  # stays whole: never pieces out of reach under one label
+        out[sl][own] = parts[own]
+    # relabel compactly (touching_pairs / merges index by label): each value's rank among the
+    # values present, as np.unique(return_inverse=True) gives, by a lookup (no sort: 10x faster)
+    present = np.zeros(int(out.max()) + 1, bool)
+    present[out.ravel()] = True
+    rank = (np.cumsum(present) - 1).astype(np.int32)
+    return rank[out]
 
 
 def _merge_close(
@@ -250,18 +385,32 @@ def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
 
 
 def merge_building_parts(
-    labels: np.ndarray, layers: dict[str, np.ndarray], params: SegmentParams
+    labels: np.ndarray,
+    layers: dict[str, np.ndarray],
+    params: SegmentParams,
+    gsd_m: float | None = None,
 ) -> np.ndarray:
-    """Re-merge split parts of one building by roof material (needs red, green, blue).
+    """Cut instances on roof-colour edges, then re-merge split parts of one building by roof
+    material (needs red, green, blue).
 
-    ``merge_chroma_max`` (:func:`merge_same_material`) first, then ``merge_colour_max``
-    (:func:`merge_similar_neighbours`); without imagery the labels are returned unchanged.
+    ``split_chroma_step`` (:func:`split_on_colour_edges`, needs ``gsd_m``: metres per pixel of
+    ``labels``) first, then ``merge_chroma_max`` with ``merge_pitch_slope``
+    (:func:`merge_same_material`, :func:`pitched_parts`; needs ``layers["ndsm"]`` and
+    ``gsd_m``), then ``merge_colour_max`` (:func:`merge_similar_neighbours`); without imagery
+    the labels are returned unchanged.
     """
     if not all(c in layers for c in ("red", "green", "blue")):
         return labels
     rgb = np.stack([layers[c] for c in ("red", "green", "blue")])
+    if params.split_chroma_step is not None and gsd_m is not None:
+        labels = split_on_colour_edges(
+            labels, rgb, gsd_m, params.split_chroma_step, params.min_area_m2
+        )
     if params.merge_chroma_max is not None:
-        labels = merge_same_material(labels, rgb, params.merge_chroma_max)
+        pitched = None
+        if params.merge_pitch_slope is not None and gsd_m is not None and "ndsm" in layers:
+            pitched = pitched_parts(labels, layers["ndsm"], gsd_m, params.merge_pitch_slope)
+        labels = merge_same_material(labels, rgb, params.merge_chroma_max, pitched)
     if params.merge_colour_max is not None:
         labels = merge_similar_neighbours(labels, rgb, params.merge_colour_max)
     return labels

@@ -9,11 +9,16 @@ Every cue is a soft gate in [0, 1] (a logistic step, so the fused value stays a 
     vegetation is green (excess green of chromatic coordinates; only with imagery);
 ``g_rough = 1 - sigmoid((rough - roughness_max_m) / (roughness_max_m / 4))``
     roofs are locally planar: ``rough`` is the median over ``roughness_window_m`` (2.25 m) of
-    |nDSM - 3x3 mean| (model grid), high in tree crowns and low on roofs even at their edges.
+    |nDSM - 3x3 median| (:func:`roughness_mad_m`), high in tree crowns and zero on planes,
+    along straight walls and steps, and (after the window median) on 1-px ridge lines. It is
+    computed on the coarser of the working and the model grid: on a 0.5 m lidar nDSM
+    upsampled to the 0.25 m model grid the interpolated values lie on planes between the
+    samples, which hid tree crowns (Montpellier: median 0.09 m in class-5 crowns there vs
+    0.41 m on the 0.5 m samples; see docs/segmentation.md, "Real data").
 
-``fused``  ``p = p_model * g_height`` (``* g_veg`` if ``exg_in_fused``, ``* g_rough`` if
-           ``roughness_in_fused``; both off by default: the model sees colour and nDSM, and
-           the excess-green gate removed green roofs)
+``fused``  ``p = p_model * g_height`` (``* g_rough`` if ``roughness_in_fused``, on by default:
+           the RGB model trained on samples calls real tree crowns buildings; ``* g_veg`` if
+           ``exg_in_fused``, off by default: the excess-green gate removed green roofs)
 ``model``  ``p = p_model``
 ``rule``   ``p = g_height * g_rough * g_veg`` -- the nDSM rule for surveys without a model
            or without imagery (then ``g_veg = 1``).
@@ -26,7 +31,7 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 
-from pipeline.segmentation.channels import excess_green, roughness_m
+from pipeline.segmentation.channels import _nan_fill, excess_green
 from pipeline.segmentation.params import SegmentParams
 
 
@@ -58,31 +63,74 @@ def vegetation_gate(layers: Mapping[str, np.ndarray], params: SegmentParams) -> 
     return 1.0 - _sigmoid((exg - params.exg_max) / params.exg_softness)
 
 
+def _median(a: np.ndarray, k: int) -> np.ndarray:
+    # cv2's float median is limited to 5 px; larger windows on uint8 centimetres (<= 2.55 m)
+    if k <= 5:
+        return cv2.medianBlur(a, k)
+    cm = np.clip(a * 100.0, 0, 255).astype(np.uint8)
+    return cv2.medianBlur(cm, k).astype(np.float32) / 100.0
+
+
+def roughness_mad_m(ndsm: np.ndarray, gsd_m: float, window_m: float = 2.25) -> np.ndarray:
+    """Windowed median of |nDSM - 3x3 median|, metres (NaN filled with 0), on pixels of gsd_m.
+
+    Zero on planes (sloped too), on both sides of a straight wall or step (the 3x3 median is
+    the value of the majority side) and, after the ``window_m`` median, on 1-px ridge lines;
+    high in tree crowns. (|nDSM - 3x3 mean|, :func:`~pipeline.segmentation.channels.
+    roughness_m`, is high in a band along every wall and step: on a 0.5 m grid that band is
+    wider than half the window and cut Delft's terraced blocks apart.)
+    """
+    z = _nan_fill(ndsm)
+    dev = np.abs(z - cv2.medianBlur(z, 3))
+    return _median(dev, _window_px(window_m, gsd_m))
+
+
+def _window_px(window_m: float, gsd_m: float) -> int:
+    return max(3, int(round(window_m / gsd_m)) // 2 * 2 + 1)
+
+
 def roughness_gate(
     ndsm: np.ndarray, params: SegmentParams, gsd_m: float = 0.25
 ) -> np.ndarray | None:
-    """Soft planarity gate on the windowed median roughness, or None when off."""
+    """Soft planarity gate on :func:`roughness_mad_m` (pixels of ``gsd_m``), or None when off."""
     if params.roughness_max_m is None:
         return None
-    k = max(3, int(round(params.roughness_window_m / gsd_m)) // 2 * 2 + 1)
-    rough = roughness_m(ndsm)
-    # cv2's float median is limited to 5 px; larger windows on uint8 centimetres (<= 2.55 m)
-    if k <= 5:
-        rough = cv2.medianBlur(rough, k)
-    else:
-        cm = np.clip(rough * 100.0, 0, 255).astype(np.uint8)
-        rough = cv2.medianBlur(cm, k).astype(np.float32) / 100.0
+    rough = roughness_mad_m(ndsm, gsd_m, params.roughness_window_m)
     s = params.roughness_max_m / 4.0
     return 1.0 - _sigmoid((rough - params.roughness_max_m) / s)
 
 
 def model_grid_gates(
-    layers: Mapping[str, np.ndarray], params: SegmentParams, *, rule: bool, gsd_m: float = 0.25
+    layers: Mapping[str, np.ndarray],
+    params: SegmentParams,
+    *,
+    rule: bool,
+    gsd_m: float = 0.25,
+    native: tuple[np.ndarray, float] | None = None,
 ) -> np.ndarray | None:
-    """Product of the gates computed on the model grid (vegetation, roughness), or None."""
+    """Product of the gates on the model grid (vegetation, roughness), or None.
+
+    ``native``: optional (nDSM, pixel size m) of the working grid. When it is coarser than the
+    model grid, the roughness gate is computed there and resized (bilinear) to the model grid:
+    upsampled values carry no roughness of their own. Only while the window spans at least 5
+    native samples (pixels up to ~0.6 m for 2.25 m): with 3 the window median cannot remove a
+    1-sample corner or ridge, and on a 2 m grid (Alexandria) every corner of a house was
+    "rough"; coarser grids keep the model-grid gate (which then passes nearly everything).
+    """
     gates = [vegetation_gate(layers, params) if rule or params.exg_in_fused else None]
     if rule or params.roughness_in_fused:
-        gates.append(roughness_gate(layers["ndsm"], params, gsd_m))
+        ndsm = layers["ndsm"]
+        if (
+            native is not None
+            and native[1] > gsd_m * (1.0 + 1e-6)
+            and _window_px(params.roughness_window_m, native[1]) >= 5
+        ):
+            g = roughness_gate(native[0], params, native[1])
+            if g is not None:
+                g = cv2.resize(g, (ndsm.shape[1], ndsm.shape[0]), interpolation=cv2.INTER_LINEAR)
+            gates.append(g)
+        else:
+            gates.append(roughness_gate(ndsm, params, gsd_m))
     gates = [g for g in gates if g is not None]
     if not gates:
         return None

@@ -43,7 +43,9 @@ class SegmentParams(BaseModel):
         2.25, gt=0.0, description="Side of the median window of the roughness gate."
     )
     roughness_in_fused: bool = Field(
-        False, description="Apply the roughness gate to the model too (always used by the rule)."
+        True,
+        description="Apply the roughness gate to the model too (always used by the rule): the "
+        "RGB model calls real tree crowns buildings (docs/segmentation.md, Real data).",
     )
     threshold: float = Field(0.5, gt=0.0, lt=1.0, description="Building if fused prob >= this.")
     # --- clean-up ---
@@ -65,6 +67,16 @@ class SegmentParams(BaseModel):
         0.02,
         description="Re-merge touching split parts whose sunlit mean chromaticity differ less "
         "(0..1; the same roof material); None = off.",
+    )
+    merge_pitch_slope: float | None = Field(
+        0.25,
+        description="Re-merge by material only parts of one roof form: pitched (lower "
+        "quartile of the interior nDSM slope >= this, m/m) or flat; None = any form.",
+    )
+    split_chroma_step: float | None = Field(
+        0.05,
+        description="With imagery, also cut instances where the roof chromaticity (3x3 range, "
+        "0..1) changes by more than this (a neighbour of another material); None = off.",
     )
     split_step_m: float | None = Field(
         0.5,

@@ -5,11 +5,13 @@ The segment stage calls, per tile::
     card, session = load_model(name)                   # once per process (cached)
     prob, labels = segment_window(rasters, transform, card=card, session=session, params=p)
     gdf = footprints_from_mask(labels, prob, rasters["ndsm"], transform, params=p,
-                               core_bounds=tile.core_bounds(grid), source=card.source, crs=crs)
+                               core_bounds=tile.core_bounds(grid), candidate_band_m=2.0,
+                               source=card.source, crs=crs)
 
-and concatenates the per-tile frames: a footprint is kept only by the tile whose core contains
-its representative point, so it comes out once, whole, when the padded margin is at least the
-largest distance from a building's representative point to its outline (plus model context).
+and joins the per-tile frames with :func:`pipeline.segmentation.seams.resolve_seams`: a
+footprint is owned by the tile whose core contains its centroid, so it comes out once, whole,
+when the padded margin is at least the largest distance from a building's centroid to its
+outline (plus model context).
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ from pipeline.segmentation.ids import building_ids
 from pipeline.segmentation.infer import LARGE_WINDOW_PX, normalise, predict
 from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.resample import to_model_grid, to_window_grid
+from pipeline.segmentation.seams import in_core
 from pipeline.segmentation.session import load_model
 from pipeline.segmentation.vectorise import outlines
 
@@ -121,8 +124,9 @@ def _refine_labels(
     hi, lo = cv2.dilate(lab, k), cv2.erode(lab, k)
     rows, cols = shape
     near = cv2.INTER_NEAREST
-    # float32 labels are exact below 2**24 instances
-    out = cv2.resize(lab, (cols, rows), interpolation=near).astype(np.int32)
+    # float32 labels (for dilate/erode) are exact below 2**24 instances; the full-resolution
+    # labels resize as int32 (a float32 -> int32 cast of the window costs 6x the resize)
+    out = cv2.resize(np.ascontiguousarray(labels_m, np.int32), (cols, rows), interpolation=near)
     band = cv2.resize((hi != lo).view(np.uint8), (cols, rows), interpolation=near)
     idx = np.flatnonzero(band)
     if idx.size:
@@ -235,7 +239,9 @@ def segment_window(
         p = np.ones(m["ndsm"].shape, np.float32)
     with _timed(profile, "fusion_cleanup"):
         if params.fusion != "model":
-            gates = model_grid_gates(m, params, rule=rule, gsd_m=card.gsd_m)
+            gates = model_grid_gates(
+                m, params, rule=rule, gsd_m=card.gsd_m, native=(layers["ndsm"], gsd)
+            )
             if gates is not None:
                 p = p * gates
             fused_m = p * height_gate(m["ndsm"], params)
@@ -258,7 +264,7 @@ def segment_window(
             min_area_m2=params.min_area_m2,
         )
         if interior is not None:  # split parts of one roof (same material) merge again
-            labels_m = merge_building_parts(labels_m, m, params)
+            labels_m = merge_building_parts(labels_m, m, params, gsd_m=card.gsd_m)
     with _timed(profile, "to_window_grid"):
         prob_w = to_window_grid(p.astype(np.float32, copy=False), shape)
         if prob_w is p:
@@ -283,6 +289,7 @@ def footprints_from_mask(
     *,
     params: SegmentParams | None = None,
     core_bounds: tuple[float, float, float, float] | None = None,
+    candidate_band_m: float = 0.0,
     source: str = "",
     crs: object | None = None,
 ) -> gpd.GeoDataFrame:
@@ -300,8 +307,12 @@ def footprints_from_mask(
         Unused by the polygons themselves (kept for the API: instance splitting on nDSM steps
         happens in :func:`segment_window`); may be None.
     core_bounds:
-        (left, bottom, right, top) metres: keep only footprints whose representative point lies
-        in this box (left/bottom inclusive, right/top exclusive), so tiles do not duplicate.
+        (left, bottom, right, top) metres: keep only footprints whose centroid lies in this box
+        (:func:`pipeline.segmentation.seams.in_core`), so tiles do not duplicate.
+    candidate_band_m:
+        With ``core_bounds``: also keep those whose centroid lies up to this far outside the
+        box, and add a bool column ``owned`` (centroid in the box) for
+        :func:`pipeline.segmentation.seams.resolve_seams`.
 
     Returns
     -------
@@ -327,11 +338,14 @@ def footprints_from_mask(
         return gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs)
     geoms = np.array(polys, dtype=object)
     keep = ~shapely.is_empty(geoms) & (shapely.area(geoms) >= params.min_area_m2)
+    owned = np.ones(len(geoms), bool)
     if core_bounds is not None:
-        rp = shapely.get_coordinates(shapely.point_on_surface(geoms))
-        left, bottom, right, top = core_bounds
-        keep &= (rp[:, 0] >= left) & (rp[:, 0] < right) & (rp[:, 1] > bottom) & (rp[:, 1] <= top)
-    geoms, keys = geoms[keep], keys[keep]
+        # the centroid moves little when two tiles outline a building slightly differently
+        # (point_on_surface can jump between the arms of an L: pipeline.segmentation.seams)
+        c = shapely.get_coordinates(shapely.centroid(geoms))
+        owned = in_core(c, core_bounds)
+        keep &= in_core(c, core_bounds, candidate_band_m) if candidate_band_m > 0 else owned
+    geoms, keys, owned = geoms[keep], keys[keep], owned[keep]
     # mean probability per instance over its pixels only (buildings cover a fraction)
     flat = labels.ravel()
     idx = np.flatnonzero(flat)
@@ -347,6 +361,7 @@ def footprints_from_mask(
             "area_m2": shapely.area(geoms).round(2),
             "confidence": np.round(np.asarray(conf, dtype=float), 4),
             "source": source,
+            **({"owned": owned} if core_bounds is not None and candidate_band_m > 0 else {}),
         },
         geometry=list(geoms),
         crs=crs,

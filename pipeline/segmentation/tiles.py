@@ -11,16 +11,16 @@ from collections.abc import Mapping
 
 import geopandas as gpd
 import numpy as np
-import pandas as pd
 from affine import Affine
 
 from pipeline.grid import WorkingGrid, make_tiles
 from pipeline.segmentation.card import ModelCard
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.seams import CANDIDATE_BAND_M, resolve_seams
 from pipeline.segmentation.segment import footprints_from_mask, segment_window
 
 #: Padded margin that keeps every building of the synthetic samples whole in the tile owning
-#: its representative point (largest rep-point-to-outline distance ~ 26 m) with model context.
+#: its centroid (largest centroid-to-outline distance 25-32 m) with model context.
 RECOMMENDED_OVERLAP_M = 32.0
 
 
@@ -60,6 +60,7 @@ def segment_arrays(
                 wt,
                 params=params,
                 core_bounds=tile.core_bounds(grid),
+                candidate_band_m=CANDIDATE_BAND_M,
                 source=card.source,
                 crs=crs,
             )
@@ -72,5 +73,5 @@ def segment_arrays(
             int(tile.core.row_off) : int(tile.core.row_off + tile.core.height),
             int(tile.core.col_off) : int(tile.core.col_off + tile.core.width),
         ] = p[r0 : r0 + int(c.height), c0 : c0 + int(c.width)]
-    gdf = gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), crs=crs)
+    gdf = gpd.GeoDataFrame(resolve_seams(frames), crs=crs)
     return gdf, prob

@@ -3,13 +3,15 @@
 Per tile (one dask task each) the padded window of the working-grid COGs (ortho, nDSM, DSM) goes
 through :func:`pipeline.segmentation.segment_window` (onnxruntime, one session per worker
 process, sliding windows aligned to a global grid so overlapping tiles agree) and
-:func:`~pipeline.segmentation.footprints_from_mask`, which keeps the buildings whose
-representative point lies in the tile's core: a building crossing tile borders comes out once,
-whole, when the margin (``stages.segment.overlap_m``, default 32 m) exceeds its reach from that
-point. A last step merges the tiles' footprints into ``stages/segment/buildings.gpkg`` (working
-CRS; ``id``, ``area_m2``, ``confidence``, ``source``) and their probability cores into
-``rasters/building_probability.tif`` (uint8 ``round(p * 254)``, 255 = nodata, band scale
-1/254 so GDAL readers that apply scale/offset see 0-1).
+:func:`~pipeline.segmentation.footprints_from_mask`, which keeps the buildings whose centroid
+lies in the tile's core (and, as candidates, up to 2 m outside it): a building crossing tile
+borders comes out once, whole, when the margin (``stages.segment.overlap_m``, default 32 m)
+exceeds its reach from that point. A last step resolves the seams
+(:func:`pipeline.segmentation.seams.resolve_seams`) and merges the tiles' footprints into
+``stages/segment/buildings.gpkg`` (working CRS; ``id``, ``area_m2``, ``confidence``,
+``source``) and their probability cores into ``rasters/building_probability.tif`` (uint8
+``round(p * 254)``, 255 = nodata, band scale 1/254 so GDAL readers that apply scale/offset see
+0-1).
 """
 
 from __future__ import annotations
@@ -22,7 +24,6 @@ from typing import Any
 
 import geopandas as gpd
 import numpy as np
-import pandas as pd
 import rasterio
 from affine import Affine
 from rasterio.windows import Window
@@ -47,12 +48,17 @@ PROBABILITY_LEVELS = 254
 PROBABILITY_SCALE = 1.0 / PROBABILITY_LEVELS
 PROBABILITY_NODATA = 255
 PROBABILITY_BLOCK = 512  # COG block edge, px; overviews stop once the level fits one block
+PROBABILITY_DEFLATE_LEVEL = 4
 
 
 def quantise_probability(prob: np.ndarray) -> np.ndarray:
     """Building probability (0-1, NaN = nodata) as uint8 ``round(p * 254)``, 255 = nodata."""
-    q = np.rint(np.clip(prob, 0.0, 1.0) * np.float32(PROBABILITY_LEVELS))
-    return np.where(np.isfinite(prob), q, PROBABILITY_NODATA).astype(np.uint8)
+    # in place on one float32 copy (a tile core is 4 Mpx): clip keeps NaN, +-inf clip to 0/254
+    q = np.multiply(prob, np.float32(PROBABILITY_LEVELS), dtype=np.float32)
+    np.clip(q, np.float32(0.0), np.float32(PROBABILITY_LEVELS), out=q)
+    np.rint(q, out=q)
+    np.copyto(q, np.float32(PROBABILITY_NODATA), where=np.isnan(q))
+    return q.astype(np.uint8)
 
 
 # The stage's margin (32 m) is large, so small tiles repeat much work: a 100 m tile processes
@@ -80,17 +86,30 @@ def segment_tile(
     footprints_path: str,
     probability_path: str,
     overview_paths: Sequence[str] = (),
+    profile: dict[str, float] | None = None,
 ) -> dict[str, Any]:
     """Task: footprints owned by one tile (GeoJSON, working CRS) and its probability core.
 
     ``overview_paths`` (level 1, 2, ...) receive the core's probability halved again and again
     as the COG's overview builder would (the stage passes them when cores align with every
-    level's 2x2 blocks), so the serial COG task only assembles.
+    level's 2x2 blocks), so the serial COG task only assembles. ``profile`` (bench/segment.py)
+    accumulates seconds per step, on :data:`pipeline.segmentation.segment.PROFILE_CLOCK`.
     """
     import cv2
 
     from pipeline.segmentation import footprints_from_mask, segment_window, select_model
+    from pipeline.segmentation import segment as _segment
+    from pipeline.segmentation.seams import CANDIDATE_BAND_M
     from pipeline.segmentation.session import default_threads
+
+    clock = _segment.PROFILE_CLOCK
+    t = [clock()]
+
+    def lap(key: str) -> None:
+        if profile is not None:
+            now = clock()
+            profile[key] = profile.get(key, 0.0) + now - t[0]
+            t[0] = now
 
     # one thread per single-threaded worker process: more would oversubscribe the cores
     cv2.setNumThreads(default_threads())
@@ -105,14 +124,19 @@ def segment_tile(
     # segment_window reads the DSM only for a dsm_slope channel: skip decoding it otherwise
     # (a third of the window's bytes)
     wanted = {n for n in rasters if n != "dsm" or "dsm_slope" in card.channel_names}
+    lap("load_model")
     with rasterio.Env(**GDAL_ENV):
         arrays = {
             name: _read(path, pwin, [1, 2, 3, 4] if name == "ortho" else None)
             for name, path in rasters.items()
             if name in wanted
         }
+    lap("read")
     ptransform = window_transform(pwin, wg.transform)
-    prob, labels = segment_window(arrays, ptransform, card=card, session=session, params=lib)
+    prob, labels = segment_window(
+        arrays, ptransform, card=card, session=session, params=lib, profile=profile
+    )
+    t[0] = clock()  # segment_window's steps are in the profile already
     core_bounds = rasterio.windows.bounds(cwin, wg.transform)
     frame = footprints_from_mask(
         labels,
@@ -121,15 +145,18 @@ def segment_tile(
         ptransform,
         params=lib,
         core_bounds=core_bounds,
+        candidate_band_m=CANDIDATE_BAND_M,
         source=card.source,
         crs=wg.crs,
     )
+    lap("vectorise")
     text = (
-        frame[COLUMNS].to_json(sort_keys=True, drop_id=True)
+        frame[[*COLUMNS[:-1], "owned", "geometry"]].to_json(sort_keys=True, drop_id=True)
         if len(frame)
         else json.dumps({"type": "FeatureCollection", "features": []})
     )
     write_bytes_atomic(footprints_path, text.encode())
+    lap("write_footprints")
     r0, c0 = int(cwin.row_off - pwin.row_off), int(cwin.col_off - pwin.col_off)
     core_prob = prob[r0 : r0 + int(cwin.height), c0 : c0 + int(cwin.width)]
     level = quantise_probability(core_prob)[None]
@@ -148,15 +175,18 @@ def segment_tile(
             compression="zstd",
             compression_level=1,
         )
+    lap("write_probability")
     return {"buildings": len(frame), "model": card.source}
 
 
 def segment_merge(*, tiles: list[str], crs_wkt: str, out_path: str) -> dict[str, Any]:
-    """Task: one footprint layer from the tiles' GeoJSON files."""
+    """Task: one footprint layer from the tiles' GeoJSON files (seams resolved)."""
+    from pipeline.segmentation.seams import resolve_seams
+
     frames = [gpd.read_file(t) for t in tiles]
-    frames = [f for f in frames if len(f)]
+    frames = [f.set_crs(crs_wkt, allow_override=True) for f in frames if len(f)]
     if frames:
-        merged = gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), crs=crs_wkt)
+        merged = resolve_seams(frames)
     else:
         merged = gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs_wkt)
     merged = merged.set_crs(crs_wkt, allow_override=True)[COLUMNS]
@@ -175,16 +205,29 @@ _MEAN_LUT = np.full((5, 4 * 255 + 1), PROBABILITY_NODATA, np.uint8)
 _MEAN_LUT[1:] = np.rint(np.arange(4 * 255 + 1) / np.arange(1, 5)[:, None]).clip(0, 255)
 
 
+_MEAN_LUT_FLAT = _MEAN_LUT.ravel()
+
+
 def halve_probability(level: np.ndarray) -> np.ndarray:
     """2x2 average of a (1, rows, cols) uint8 probability level ignoring nodata (255), equal to
-    :func:`~pipeline.io.overviews.downsample2` (``average``) but in integers, 4x faster."""
+    :func:`~pipeline.io.overviews.downsample2` (``average``) but in integers, 15x faster."""
     _, h, w = level.shape
-    q = np.pad(level[0], ((0, h % 2), (0, w % 2)), constant_values=PROBABILITY_NODATA)
-    quad = [q[0::2, 0::2], q[0::2, 1::2], q[1::2, 0::2], q[1::2, 1::2]]
-    valid = [v != PROBABILITY_NODATA for v in quad]
-    total = sum(np.where(ok, v, 0).astype(np.uint16) for v, ok in zip(quad, valid, strict=True))
-    count = sum(ok.astype(np.uint8) for ok in valid)
-    return _MEAN_LUT[count, total][None]
+    q = level[0]
+    if h % 2 or w % 2:
+        q = np.pad(q, ((0, h % 2), (0, w % 2)), constant_values=PROBABILITY_NODATA)
+    quad = (q[0::2, 0::2], q[0::2, 1::2], q[1::2, 0::2], q[1::2, 1::2])
+    total = quad[0].astype(np.uint16)
+    for v in quad[1:]:
+        total += v
+    if not (q == PROBABILITY_NODATA).any():  # most tiles: one row of the table
+        return _MEAN_LUT[4].take(total)[None]
+    bad = (quad[0] == PROBABILITY_NODATA).view(np.uint8).copy()
+    for v in quad[1:]:
+        bad += (v == PROBABILITY_NODATA).view(np.uint8)
+    # sum of the valid values, and the table's row (count of valid values) as a flat index
+    total -= bad.astype(np.uint16) * np.uint16(PROBABILITY_NODATA)
+    total += (np.uint16(4) - bad).astype(np.uint16) * np.uint16(_MEAN_LUT.shape[1])
+    return _MEAN_LUT_FLAT.take(total)[None]
 
 
 def pyramid_windows(
@@ -226,6 +269,10 @@ def probability_cog(
         scale=PROBABILITY_SCALE,
         offset=0.0,
         blocksize=PROBABILITY_BLOCK,
+        # a serial task: deflate level 4 without predictor writes a probability map (large
+        # constant areas) 1.6x faster than level 6 with it, 2 % larger (400 m survey: 0.10 s)
+        compression_level=PROBABILITY_DEFLATE_LEVEL,
+        predictor=False,
         overview_chunks=(
             [[(Path(p), w) for p, w in level] for level in overview_chunks]
             if overview_chunks
