@@ -61,33 +61,41 @@ def object_errors(
     ip, it, _ = match_footprints(p, t, iou_threshold=iou_threshold)
     ap = shapely.area(p) if len(p) else np.zeros(0)
     at = shapely.area(t) if len(t) else np.zeros(0)
-    inter = np.zeros((len(p), len(t)))
+    a = b = np.zeros(0, np.int64)
     if len(p) and len(t):
         a, b = shapely.STRtree(t).query(p, predicate="intersects")
-        inter[a, b] = shapely.area(shapely.intersection(p[a], t[b]))
-    for j in np.setdiff1d(np.arange(len(t)), it):
-        col = inter[:, j]
-        if col.sum() < 0.5 * at[j]:
-            cat = "missed"
-        elif (col > share * at[j]).sum() >= 2:
-            cat = "split"
-        elif ap[int(col.argmax())] > at[j]:
-            cat = "merged"
-        else:
-            cat = "other"
-        out["truth"][cat].append(round(float(at[j]), 1))
-    for i in np.setdiff1d(np.arange(len(p)), ip):
-        row = inter[i]
-        if row.sum() < 0.5 * ap[i]:
-            cat = "off_truth"
-        elif (row > share * ap[i]).sum() >= 2:
-            cat = "spans_truths"
-        elif at[int(row.argmax())] > ap[i]:
-            cat = "fragment"
-        else:
-            cat = "other"
-        out["predicted"][cat].append(round(float(ap[i]), 1))
-    for side in out.values():
-        for areas in side.values():
-            areas.sort(reverse=True)
+    inter = shapely.area(shapely.intersection(p[a], t[b])) if len(a) else np.zeros(0)
+    sides = (
+        ("truth", TRUTH_ERRORS, b, a, at, ap, np.setdiff1d(np.arange(len(t)), it)),
+        ("predicted", PREDICTED_ERRORS, a, b, ap, at, np.setdiff1d(np.arange(len(p)), ip)),
+    )
+    for side, names, own, other, own_area, other_area, unmatched in sides:
+        cat = _categories(own, other, inter, own_area, other_area, share)[unmatched]
+        for k, name in enumerate(names):
+            areas = np.sort(own_area[unmatched][cat == k])[::-1]
+            out[side][name] = [round(float(x), 1) for x in areas]
     return out
+
+
+def _categories(
+    own: np.ndarray,
+    other: np.ndarray,
+    inter: np.ndarray,
+    own_area: np.ndarray,
+    other_area: np.ndarray,
+    share: float,
+) -> np.ndarray:
+    """Per footprint of one side (overlap pairs ``own``-``other`` with areas ``inter``): 0 less
+    than half covered, 1 two or more partners over ``share``, 2 its largest-overlap partner is
+    larger, 3 other."""
+    n = len(own_area)
+    cover = np.bincount(own, weights=inter, minlength=n)
+    partners = np.bincount(own[inter > share * own_area[own]], minlength=n)
+    largest = np.zeros(n)
+    if len(own):
+        order = np.lexsort((inter, own))  # per footprint, its largest overlap comes last
+        last = np.r_[own[order][1:] != own[order][:-1], True]
+        largest[own[order][last]] = other_area[other[order][last]]
+    return np.select(
+        [cover < 0.5 * own_area, partners >= 2, largest > own_area], [0, 1, 2], default=3
+    )
