@@ -4,6 +4,7 @@
     python bench/segment_accuracy.py real --mtp /tmp/mtp --delft /tmp/delft
     python bench/segment_accuracy.py synthetic --lidar --model building-ndsm-unet8 --modes fused
     python bench/segment_accuracy.py real --lidar-models building-ndsm-unet8
+    python bench/segment_accuracy.py ndvi   # Montpellier: what an NDVI gate could do
 
 ``synthetic``: 400 m x 400 m at 0.1 m samples of seeds never used in training (training uses
 1000+, validation 1900+), scored against truth/buildings.geojson.
@@ -161,9 +162,54 @@ def real(a: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def ndvi(a: argparse.Namespace) -> list[dict]:
+    """What an NDVI gate could do on Montpellier (not in the pipeline: ingest reads no NIR).
+
+    The tile's colour-infrared BD ORTHO (bands NIR, red, green) gives NDVI = (NIR - R) /
+    (NIR + R), averaged onto the working grid; the fused footprints of the default path are
+    rasterised and pixels above each NDVI threshold removed: a pixel-level estimate of a gate.
+    """
+    from rasterio.warp import Resampling, reproject
+
+    out = a.mtp
+    r, t, crs = _read_out(out)
+    with rasterio.open(out / "rasters" / "ndsm.tif") as src:
+        valid, shape = src.read_masks(1) > 0, src.shape
+    _, tmask, _ = footprints_from_class_raster(out / "rasters" / "classes.tif")
+    with rasterio.open(out / "rasters" / "classes.tif") as src:
+        classes = src.read(1)
+    irc_path = a.shared / "montpellier" / "ortho_irc_77055_627760_20cm.tif"
+    with rasterio.open(irc_path) as src:
+        irc, irc_t = src.read().astype(np.float32), src.transform
+    index = (irc[0] - irc[1]) / np.maximum(irc[0] + irc[1], 1.0)
+    index[(irc == 255).all(0)] = np.nan  # the file's nodata
+    nd = np.full(shape, np.nan, np.float32)
+    # the file's CRS is a non-authority WKT equal to Lambert-93 (see ../shared/data/README.md)
+    reproject(index, nd, src_transform=irc_t, src_crs="EPSG:2154", dst_transform=t,
+              dst_crs="EPSG:2154", resampling=Resampling.average, src_nodata=np.nan,
+              dst_nodata=np.nan)  # fmt: skip
+    card, session = load_model(a.model)
+    gdf, _ = segment_arrays(r, t, crs, card=card, session=session, params=SegmentParams())
+    pm = rasterize([(g, 1) for g in gdf.geometry], out_shape=shape, transform=t).astype(bool)
+    tm = tmask & valid
+
+    def iou(m: np.ndarray) -> float:
+        m = m & valid
+        return round(float((m & tm).sum() / max((m | tm).sum(), 1)), 3)
+
+    row = {
+        "ndvi_class6_p50_p90": np.round(np.nanpercentile(nd[classes == 6], [50, 90]), 3).tolist(),
+        "ndvi_class5_p10_p50": np.round(np.nanpercentile(nd[classes == 5], [10, 50]), 3).tolist(),
+        "fused_pixel_iou": iou(pm),
+    }
+    row.update({f"with_ndvi_gate_{x:g}": iou(pm & ~(nd > x)) for x in (0.1, 0.2, 0.3, 0.4)})
+    print(json.dumps(row), flush=True)
+    return [row]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=["synthetic", "real"])
+    ap.add_argument("what", choices=["synthetic", "real", "ndvi"])
     ap.add_argument("--seeds", default="1,2,3,4,5")
     ap.add_argument("--model", default="building-rgbn-unet8")
     ap.add_argument("--modes", default="fused,model,rule")
@@ -178,7 +224,7 @@ def main() -> None:
         "--shared", type=Path, default=Path(os.environ.get("TWIN_SHARED_DATA", "/work/shared/data"))
     )
     a = ap.parse_args()
-    synthetic(a) if a.what == "synthetic" else real(a)
+    {"synthetic": synthetic, "real": real, "ndvi": ndvi}[a.what](a)
 
 
 if __name__ == "__main__":
