@@ -18,7 +18,13 @@ CORE_B = (100.0, 0.0, 200.0, 100.0)  # tile B: x 100-200
 def _frame(geoms: list[Polygon], core: tuple[float, float, float, float]) -> gpd.GeoDataFrame:
     c = shapely.get_coordinates(shapely.centroid(np.array(geoms, dtype=object)))
     return gpd.GeoDataFrame(
-        {"id": building_ids(geoms), "owned": in_core(c, core)}, geometry=geoms, crs="EPSG:32631"
+        {
+            "id": building_ids(geoms),
+            "area_m2": shapely.area(np.array(geoms, dtype=object)).round(2),
+            "owned": in_core(c, core),
+        },
+        geometry=geoms,
+        crs="EPSG:32631",
     )
 
 
@@ -75,6 +81,20 @@ def test_owned_by_both_keeps_the_smaller_id_whatever_the_tile_order() -> None:
     second = resolve_seams([b, a])
     assert len(first) == len(second) == 1
     assert first["id"].iloc[0] == second["id"].iloc[0] == min(a["id"].iloc[0], b["id"].iloc[0])
+
+
+def test_a_block_longer_than_the_margin_keeps_what_the_neighbour_saw() -> None:
+    # A owns a terraced row but its window ends at x = 120; B's window sees the row to x = 160
+    a = _frame([box(60, 10, 120, 22)], CORE_A)  # centroid 90: owned by A
+    b = _frame([box(70, 10.2, 160, 22)], CORE_B)  # centroid 115: owned by B as well
+    c = _frame([box(60.3, 10, 120, 22)], CORE_B)  # a third outline, 0.3 m off A's: a sliver
+    out = resolve_seams([a, b, c], min_area_m2=15.0)
+    covered = shapely.union_all(out.geometry.values)
+    assert covered.covers(box(60.5, 10.5, 159.5, 21.5))  # nothing of the row is lost
+    assert len(out) == 1  # one outline, grown by what B saw beyond A's window; no sliver
+    g = out.geometry.values[0]
+    assert g.geom_type == "Polygon" and out["area_m2"].iloc[0] == pytest.approx(g.area, abs=0.01)
+    assert out["id"].iloc[0] == building_ids([g])[0]  # the id follows the grown outline
 
 
 def test_neighbours_and_distinct_buildings_are_kept() -> None:

@@ -6,6 +6,7 @@ padded windows from the working-grid COGs instead.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping
 
@@ -16,7 +17,7 @@ from affine import Affine
 from pipeline.grid import WorkingGrid, make_tiles
 from pipeline.segmentation.card import ModelCard
 from pipeline.segmentation.params import SegmentParams
-from pipeline.segmentation.seams import CANDIDATE_BAND_M, resolve_seams
+from pipeline.segmentation.seams import resolve_seams
 from pipeline.segmentation.segment import footprints_from_mask, segment_window
 
 #: Padded margin that keeps every building of the synthetic samples whole in the tile owning
@@ -60,7 +61,7 @@ def segment_arrays(
                 wt,
                 params=params,
                 core_bounds=tile.core_bounds(grid),
-                candidate_band_m=CANDIDATE_BAND_M,
+                candidate_band_m=math.inf,  # every footprint: resolve_seams decides
                 source=card.source,
                 crs=crs,
             )
@@ -73,5 +74,5 @@ def segment_arrays(
             int(tile.core.row_off) : int(tile.core.row_off + tile.core.height),
             int(tile.core.col_off) : int(tile.core.col_off + tile.core.width),
         ] = p[r0 : r0 + int(c.height), c0 : c0 + int(c.width)]
-    gdf = gpd.GeoDataFrame(resolve_seams(frames), crs=crs)
+    gdf = gpd.GeoDataFrame(resolve_seams(frames, min_area_m2=params.min_area_m2), crs=crs)
     return gdf, prob

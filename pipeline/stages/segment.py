@@ -3,15 +3,14 @@
 Per tile (one dask task each) the padded window of the working-grid COGs (ortho, nDSM, DSM) goes
 through :func:`pipeline.segmentation.segment_window` (onnxruntime, one session per worker
 process, sliding windows aligned to a global grid so overlapping tiles agree) and
-:func:`~pipeline.segmentation.footprints_from_mask`, which keeps the buildings whose centroid
-lies in the tile's core (and, as candidates, up to 2 m outside it): a building crossing tile
-borders comes out once, whole, when the margin (``stages.segment.overlap_m``, default 32 m)
-exceeds its reach from that point. A last step resolves the seams
-(:func:`pipeline.segmentation.seams.resolve_seams`) and merges the tiles' footprints into
-``stages/segment/buildings.gpkg`` (working CRS; ``id``, ``area_m2``, ``confidence``,
-``source``) and their probability cores into ``rasters/building_probability.tif`` (uint8
-``round(p * 254)``, 255 = nodata, band scale 1/254 so GDAL readers that apply scale/offset see
-0-1).
+:func:`~pipeline.segmentation.footprints_from_mask`, which flags the buildings whose centroid
+lies in the tile's core as owned: a building crossing tile borders comes out once, whole, when
+the margin (``stages.segment.overlap_m``, default 32 m) exceeds its reach from that point. A
+last step resolves the seams (:func:`pipeline.segmentation.seams.resolve_seams`) and merges the
+tiles' footprints into ``stages/segment/buildings.gpkg`` (working CRS; ``id``, ``area_m2``,
+``confidence``, ``source``) and their probability cores into
+``rasters/building_probability.tif`` (uint8 ``round(p * 254)``, 255 = nodata, band scale 1/254
+so GDAL readers that apply scale/offset see 0-1).
 """
 
 from __future__ import annotations
@@ -99,7 +98,6 @@ def segment_tile(
 
     from pipeline.segmentation import footprints_from_mask, segment_window, select_model
     from pipeline.segmentation import segment as _segment
-    from pipeline.segmentation.seams import CANDIDATE_BAND_M
     from pipeline.segmentation.session import default_threads
 
     clock = _segment.PROFILE_CLOCK
@@ -145,7 +143,7 @@ def segment_tile(
         ptransform,
         params=lib,
         core_bounds=core_bounds,
-        candidate_band_m=CANDIDATE_BAND_M,
+        candidate_band_m=math.inf,  # every footprint: resolve_seams decides
         source=card.source,
         crs=wg.crs,
     )
@@ -179,14 +177,16 @@ def segment_tile(
     return {"buildings": len(frame), "model": card.source}
 
 
-def segment_merge(*, tiles: list[str], crs_wkt: str, out_path: str) -> dict[str, Any]:
+def segment_merge(
+    *, tiles: list[str], crs_wkt: str, out_path: str, min_area_m2: float = 15.0
+) -> dict[str, Any]:
     """Task: one footprint layer from the tiles' GeoJSON files (seams resolved)."""
     from pipeline.segmentation.seams import resolve_seams
 
     frames = [gpd.read_file(t) for t in tiles]
     frames = [f.set_crs(crs_wkt, allow_override=True) for f in frames if len(f)]
     if frames:
-        merged = resolve_seams(frames)
+        merged = resolve_seams(frames, min_area_m2=min_area_m2)
     else:
         merged = gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs_wkt)
     merged = merged.set_crs(crs_wkt, allow_override=True)[COLUMNS]
@@ -344,6 +344,7 @@ class SegmentStage:
                     "tiles": [str(ctx.out_dir / f) for f in feet.values()],
                     "crs_wkt": grid.crs,
                     "out_path": str(ctx.out_dir / OUTPUT),
+                    "min_area_m2": stage.min_area_m2,
                 },
                 outputs=(OUTPUT,),
                 inputs=tuple(ctx.out_dir / f for f in feet.values()),
