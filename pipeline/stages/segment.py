@@ -174,7 +174,9 @@ def segment_tile(
             compression_level=1,
         )
     lap("write_probability")
-    return {"buildings": len(frame), "model": card.source}
+    # the tile reports every footprint of its window; it owns those with the centroid inside
+    owned = int(frame["owned"].sum()) if "owned" in frame else 0
+    return {"buildings": owned, "model": card.source}
 
 
 def segment_merge(
