@@ -38,7 +38,6 @@ def test_in_core_is_half_open_so_a_border_point_has_one_owner() -> None:
     p = np.array([[100.0, 50.0], [50.0, 100.0], [50.0, 0.0]])
     assert in_core(p, CORE_A).tolist() == [False, True, False]
     assert in_core(p, CORE_B).tolist() == [True, False, False]
-    assert in_core(p, CORE_A, band_m=2.0).tolist() == [True, True, True]
 
 
 def test_point_on_surface_jumps_between_arms_but_the_centroid_does_not() -> None:

@@ -35,17 +35,15 @@ SAME_BUILDING_SHARE = 0.5
 REMAINDER_OPENING_M = 1.0
 
 
-def in_core(
-    points: np.ndarray, core_bounds: tuple[float, float, float, float], band_m: float = 0.0
-) -> np.ndarray:
-    """Whether (N, 2) x/y points lie in the core grown by ``band_m`` metres.
+def in_core(points: np.ndarray, core_bounds: tuple[float, float, float, float]) -> np.ndarray:
+    """Whether (N, 2) x/y points (metres, working CRS) lie in the core.
 
     Half-open like the tiling: left inclusive, right exclusive, top inclusive, bottom exclusive
     (rows run south), so a point on a shared border belongs to exactly one core.
     """
     left, bottom, right, top = core_bounds
     x, y = points[:, 0], points[:, 1]
-    return (x >= left - band_m) & (x < right + band_m) & (y > bottom - band_m) & (y <= top + band_m)
+    return (x >= left) & (x < right) & (y > bottom) & (y <= top)
 
 
 def resolve_seams(

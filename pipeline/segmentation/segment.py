@@ -5,7 +5,7 @@ The segment stage calls, per tile::
     card, session = load_model(name)                   # once per process (cached)
     prob, labels = segment_window(rasters, transform, card=card, session=session, params=p)
     gdf = footprints_from_mask(labels, prob, rasters["ndsm"], transform, params=p,
-                               core_bounds=tile.core_bounds(grid), candidate_band_m=2.0,
+                               core_bounds=tile.core_bounds(grid), flag_owned=True,
                                source=card.source, crs=crs)
 
 and joins the per-tile frames with :func:`pipeline.segmentation.seams.resolve_seams`: a
@@ -289,7 +289,7 @@ def footprints_from_mask(
     *,
     params: SegmentParams | None = None,
     core_bounds: tuple[float, float, float, float] | None = None,
-    candidate_band_m: float = 0.0,
+    flag_owned: bool = False,
     source: str = "",
     crs: object | None = None,
 ) -> gpd.GeoDataFrame:
@@ -309,10 +309,9 @@ def footprints_from_mask(
     core_bounds:
         (left, bottom, right, top) metres: keep only footprints whose centroid lies in this box
         (:func:`pipeline.segmentation.seams.in_core`), so tiles do not duplicate.
-    candidate_band_m:
-        With ``core_bounds``: also keep those whose centroid lies up to this far outside the
-        box, and add a bool column ``owned`` (centroid in the box) for
-        :func:`pipeline.segmentation.seams.resolve_seams`.
+    flag_owned:
+        With ``core_bounds``: keep every footprint instead and add a bool column ``owned``
+        (centroid in the box) for :func:`pipeline.segmentation.seams.resolve_seams`.
 
     Returns
     -------
@@ -344,7 +343,8 @@ def footprints_from_mask(
         # (point_on_surface can jump between the arms of an L: pipeline.segmentation.seams)
         c = shapely.get_coordinates(shapely.centroid(geoms))
         owned = in_core(c, core_bounds)
-        keep &= in_core(c, core_bounds, candidate_band_m) if candidate_band_m > 0 else owned
+        if not flag_owned:
+            keep &= owned
     geoms, keys, owned = geoms[keep], keys[keep], owned[keep]
     # mean probability per instance over its pixels only (buildings cover a fraction)
     flat = labels.ravel()
@@ -361,7 +361,7 @@ def footprints_from_mask(
             "area_m2": shapely.area(geoms).round(2),
             "confidence": np.round(np.asarray(conf, dtype=float), 4),
             "source": source,
-            **({"owned": owned} if core_bounds is not None and candidate_band_m > 0 else {}),
+            **({"owned": owned} if core_bounds is not None and flag_owned else {}),
         },
         geometry=list(geoms),
         crs=crs,

@@ -6,7 +6,6 @@ padded windows from the working-grid COGs instead.
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Mapping
 
@@ -61,7 +60,7 @@ def segment_arrays(
                 wt,
                 params=params,
                 core_bounds=tile.core_bounds(grid),
-                candidate_band_m=math.inf,  # every footprint: resolve_seams decides
+                flag_owned=True,  # every footprint: resolve_seams decides
                 source=card.source,
                 crs=crs,
             )

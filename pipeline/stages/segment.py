@@ -143,7 +143,7 @@ def segment_tile(
         ptransform,
         params=lib,
         core_bounds=core_bounds,
-        candidate_band_m=math.inf,  # every footprint: resolve_seams decides
+        flag_owned=True,  # every footprint: resolve_seams decides
         source=card.source,
         crs=wg.crs,
     )
