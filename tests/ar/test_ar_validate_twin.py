@@ -32,6 +32,13 @@ pytestmark = pytest.mark.skipif(not EGM96.is_file(), reason="apt-get install -y 
 pytest.importorskip("open3d")
 
 
+def ground_ref(id_: str, x: float, y: float, h: float, size_m: float) -> dict:
+    """A ground object at (x, y) of the twin's CRS, ``h`` metres above the terrain."""
+    lon, lat = to_lonlat(x, y)
+    position = {"lat": lat, "lon": lon, "h": h, "height_ref": "ground"}
+    return {"id": id_, "kind": "ground", "size_m": [size_m] * 3, "position": position}
+
+
 def run(twin, objects):
     rep = validate_registrations(Registrations.model_validate({"objects": objects}), twin)
     return {
@@ -51,14 +58,7 @@ def test_ground_object_on_the_dtm_passes(twin):
 
 
 def test_height_ref_ground(twin):
-    lon, lat = to_lonlat(30, 120)
-    o = {
-        "id": "g",
-        "kind": "ground",
-        "size_m": [1, 1, 1],
-        "position": {"lat": lat, "lon": lon, "h": 0.7, "height_ref": "ground"},
-    }
-    res, _ = run(twin, [o])
+    res, _ = run(twin, [ground_ref("g", 30, 120, h=0.7, size_m=1)])
     st, ch = res["g"]
     assert st == "fail" and ch["base"]["value"] == pytest.approx(0.7, abs=0.01)
     assert "floating" in ch["base"]["reason"]
@@ -281,13 +281,7 @@ def test_three_point_objects_are_checked_against_the_twin(twin):
 
 
 def test_overlap_across_height_refs_with_the_twin(twin):
-    lon, lat = to_lonlat(30, 30)
-    ground = {
-        "id": "g",
-        "kind": "ground",
-        "size_m": [2, 2, 2],
-        "position": {"lat": lat, "lon": lon, "h": 0.0, "height_ref": "ground"},
-    }
+    ground = ground_ref("g", 30, 30, h=0.0, size_m=2)
     # Ellipsoidal height on the DTM, 0.5 m east: 1.5 x 2 x 2 = 6 m^3 shared.
     ell = obj("e", 30.5, 30)
     reg = Registrations.model_validate({"objects": [ground, ell]})
