@@ -44,7 +44,9 @@ def to_model_grid(
                 same[k][~ok] = np.nan
         return same
     out: dict[str, np.ndarray] = {}
-    weights: dict[int, np.ndarray] = {}  # one weight resize per distinct validity mask
+    # one weight resize per distinct validity mask; the mask is kept with its weights so that
+    # its id cannot be reused by a later temporary mask (np.isfinite of another layer)
+    weights: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for name, a in layers.items():
         rows, cols = model_shape(a.shape, gsd_m, model_gsd_m)
         ok = valid[name] if name in valid else np.isfinite(a)
@@ -65,8 +67,8 @@ def to_model_grid(
         if id(ok) not in weights:
             # valid fraction in 1/255 steps (uint8 resize: half the cost of float32)
             w8 = cv2.resize(ok_u8 * np.uint8(255), (cols, rows), interpolation=interp)
-            weights[id(ok)] = w8.astype(np.float32) / np.float32(255.0)
-        w = weights[id(ok)]
+            weights[id(ok)] = (ok, w8.astype(np.float32) / np.float32(255.0))
+        w = weights[id(ok)][1]
         with np.errstate(invalid="ignore", divide="ignore"):
             r = s / w
         r[w < 0.5] = np.nan
