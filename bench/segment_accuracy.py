@@ -4,7 +4,7 @@
     python bench/segment_accuracy.py real --mtp /tmp/mtp --delft /tmp/delft
     python bench/segment_accuracy.py synthetic --lidar --model building-ndsm-unet8 --modes fused
     python bench/segment_accuracy.py real --lidar-models building-ndsm-unet8
-    python bench/segment_accuracy.py ndvi   # Montpellier: what an NDVI gate could do
+    python bench/segment_accuracy.py ndvi   # Montpellier: pixel IoU by the NDVI gate's centre
 
 ``synthetic``: 400 m x 400 m at 0.1 m samples of seeds never used in training (training uses
 1000+, validation 1900+), scored against truth/buildings.geojson.
@@ -81,11 +81,11 @@ def synthetic(a: argparse.Namespace) -> list[dict]:
 
 def _read_out(out: Path) -> tuple[dict, object, str]:
     r = {}
-    for name in ("ortho", "ndsm", "dsm"):
+    for name in ("ortho", "nir", "ndsm", "dsm"):
         p = out / "rasters" / f"{name}.tif"
         if p.exists():
-            with rasterio.open(p) as src:
-                r[name] = src.read() if name == "ortho" else src.read(1)
+            with rasterio.open(p) as src:  # imagery with its alpha band, as the stage reads it
+                r[name] = src.read() if name in ("ortho", "nir") else src.read(1)
                 t, crs = src.transform, src.crs.to_wkt()
     return r, t, crs
 
@@ -146,7 +146,7 @@ def real(a: argparse.Namespace) -> list[dict]:
         for mode, model, extra in runs:
             card, session = load_model(model)
             lidar = mode == "rule" or model != a.model
-            rr = r if not lidar else {k: v for k, v in r.items() if k != "ortho"}
+            rr = r if not lidar else {k: v for k, v in r.items() if k not in ("ortho", "nir")}
             params = SegmentParams(fusion=mode, **extra)
             gdf, _ = segment_arrays(rr, t, crs, card=card, session=session, params=params)
             tag = f"{name} {card.source} {mode}" + "".join(f" {k}={v}" for k, v in extra.items())
@@ -163,46 +163,39 @@ def real(a: argparse.Namespace) -> list[dict]:
 
 
 def ndvi(a: argparse.Namespace) -> list[dict]:
-    """What an NDVI gate could do on Montpellier (not in the pipeline: ingest reads no NIR).
+    """Montpellier, default fused path: pixel IoU against class 6 by the NDVI gate's centre.
 
-    The tile's colour-infrared BD ORTHO (bands NIR, red, green) gives NDVI = (NIR - R) /
-    (NIR + R), averaged onto the working grid; the fused footprints of the default path are
-    rasterised and pixels above each NDVI threshold removed: a pixel-level estimate of a gate.
+    Reads the run of ``workflows/montpellier.yaml`` (``--mtp``; its ``rasters/nir.tif`` is the
+    colour-infrared image given as ``inputs.nir``) and segments it with ``ndvi_max`` None (no
+    gate), -0.05 ... 0.3; also the NDVI percentiles of class-6 and class-5 cells.
     """
-    from rasterio.warp import Resampling, reproject
+    from pipeline.segmentation.channels import ndvi as ndvi_index
 
     out = a.mtp
     r, t, crs = _read_out(out)
+    if "nir" not in r:
+        raise SystemExit(f"{out}/rasters/nir.tif missing: run workflows/montpellier.yaml there")
     with rasterio.open(out / "rasters" / "ndsm.tif") as src:
-        valid, shape = src.read_masks(1) > 0, src.shape
-    _, tmask, _ = footprints_from_class_raster(out / "rasters" / "classes.tif")
+        valid = (src.read_masks(1) > 0, src.transform)
+    tg, tmask, tt = footprints_from_class_raster(out / "rasters" / "classes.tif")
     with rasterio.open(out / "rasters" / "classes.tif") as src:
         classes = src.read(1)
-    irc_path = a.shared / "montpellier" / "ortho_irc_77055_627760_20cm.tif"
-    with rasterio.open(irc_path) as src:
-        irc, irc_t = src.read().astype(np.float32), src.transform
-    index = (irc[0] - irc[1]) / np.maximum(irc[0] + irc[1], 1.0)
-    index[(irc == 255).all(0)] = np.nan  # the file's nodata
-    nd = np.full(shape, np.nan, np.float32)
-    # the file's CRS is a non-authority WKT equal to Lambert-93 (see ../shared/data/README.md)
-    reproject(index, nd, src_transform=irc_t, src_crs="EPSG:2154", dst_transform=t,
-              dst_crs="EPSG:2154", resampling=Resampling.average, src_nodata=np.nan,
-              dst_nodata=np.nan)  # fmt: skip
-    card, session = load_model(a.model)
-    gdf, _ = segment_arrays(r, t, crs, card=card, session=session, params=SegmentParams())
-    pm = rasterize([(g, 1) for g in gdf.geometry], out_shape=shape, transform=t).astype(bool)
-    tm = tmask & valid
-
-    def iou(m: np.ndarray) -> float:
-        m = m & valid
-        return round(float((m & tm).sum() / max((m | tm).sum(), 1)), 3)
-
-    row = {
-        "ndvi_class6_p50_p90": np.round(np.nanpercentile(nd[classes == 6], [50, 90]), 3).tolist(),
-        "ndvi_class5_p10_p50": np.round(np.nanpercentile(nd[classes == 5], [10, 50]), 3).tolist(),
-        "fused_pixel_iou": iou(pm),
+    ok = (r["nir"][1] > 0) & (r["ortho"][3] > 0)
+    index = np.where(ok, ndvi_index(r["nir"][0], r["ortho"][0]), np.nan)
+    row: dict = {
+        f"ndvi_class{c}_p{'_p'.join(map(str, q))}": np.round(
+            np.nanpercentile(index[classes == c], q), 3
+        ).tolist()
+        for c, q in ((6, (50, 90, 99)), (5, (1, 10, 50)))
     }
-    row.update({f"with_ndvi_gate_{x:g}": iou(pm & ~(nd > x)) for x in (0.1, 0.2, 0.3, 0.4)})
+    card, session = load_model(a.model)
+    for x in (None, -0.05, 0.0, 0.05, 0.1, 0.2, 0.3):
+        gdf, _ = segment_arrays(
+            r, t, crs, card=card, session=session, params=SegmentParams(ndvi_max=x)
+        )
+        rep = evaluate(gdf, tg, truth_mask=(tmask, tt), valid=valid)
+        row[f"pixel_iou_ndvi_max_{x}"] = round(rep.pixel.iou, 3)
+        row[f"large_found_ndvi_max_{x}"] = f"{rep.large.detected}/{rep.large.n}"
     print(json.dumps(row), flush=True)
     return [row]
 

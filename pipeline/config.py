@@ -73,6 +73,17 @@ class Inputs(StrictModel):
     orthophoto: WorkflowPath | None = Field(
         None, description="Orthophoto GeoTIFF (RGB or RGBA, uint8 or uint16)."
     )
+    nir: WorkflowPath | None = Field(
+        None,
+        description=(
+            "Near-infrared imagery GeoTIFF (uint8 or uint16) of the same flight as the "
+            "orthophoto, e.g. a colour-infrared image or the orthophoto itself when it has an "
+            "NIR band. Gives the `nir` channel and the NDVI vegetation gate of `segment`."
+        ),
+    )
+    nir_band: int = Field(
+        1, ge=1, description="Band of `nir` holding near infrared (1-based; 4 for RGBN)."
+    )
     dsm: WorkflowPath | None = Field(
         None, description="Digital surface model GeoTIFF (float, elevations)."
     )

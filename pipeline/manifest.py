@@ -17,6 +17,7 @@ from pipeline.io.atomic import write_json_atomic
 #: Roles of artefacts, relative to OUT. Later stages add theirs here.
 ArtifactRole = Literal[
     "ortho",
+    "nir",
     "dsm",
     "dtm",
     "ndsm",

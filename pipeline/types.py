@@ -7,5 +7,5 @@ from typing import Literal, TypeAlias
 BBox: TypeAlias = tuple[float, float, float, float]
 """(left, bottom, right, top) in the CRS of the object that carries it."""
 
-RasterRole: TypeAlias = Literal["orthophoto", "dsm", "dtm"]
+RasterRole: TypeAlias = Literal["orthophoto", "nir", "dsm", "dtm"]
 VerticalUnit: TypeAlias = Literal["metre", "foot", "us_survey_foot"]

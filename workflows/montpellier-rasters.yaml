@@ -4,6 +4,9 @@
 name: montpellier-rasters
 inputs:
   orthophoto: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_rgb_77055_627760_20cm.tif
+  # the colour-infrared BD ORTHO of the same flight (bands NIR, red, green): the NDVI gate
+  nir: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_irc_77055_627760_20cm.tif
+  nir_band: 1
   dsm: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/reference/dsm_77055_627760_50cm.tif
   dtm: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/reference/dtm_77055_627760_50cm.tif
 crs: EPSG:2154

@@ -6,6 +6,9 @@
 name: montpellier
 inputs:
   orthophoto: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_rgb_77055_627760_20cm.tif
+  # the colour-infrared BD ORTHO of the same flight (bands NIR, red, green): the NDVI gate
+  nir: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_irc_77055_627760_20cm.tif
+  nir_band: 1
   point_clouds:
     - ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/test_data_*_LA93_IGN69.laz
 crs: EPSG:2154+5720     # Lambert-93 + NGF-IGN69 heights

@@ -62,7 +62,8 @@ def write_geotiff(
     if compression_level is not None:
         profile[f"{compression}_level"] = compression_level
     if alpha:
-        profile["photometric"] = "RGB"
+        # the last band is alpha: RGBA, or one grey band (e.g. near infrared) + alpha
+        profile["photometric"] = "RGB" if bands >= 4 else "MINISBLACK"
         profile["alpha"] = "YES"
     with atomic_path(path) as tmp, rasterio.open(tmp, "w", **profile) as dst:
         dst.write(data)
@@ -89,7 +90,11 @@ def _vrt_xml(
         f'<SRS dataAxisToSRSAxisMapping="1,2">{escape(crs_wkt)}</SRS>',
         f"<GeoTransform>{', '.join(repr(float(v)) for v in gt)}</GeoTransform>",
     ]
-    interps = ["Red", "Green", "Blue", "Alpha"] if alpha else ["Gray"] * bands
+    if alpha:
+        interps = ["Red", "Green", "Blue", "Alpha"] if bands >= 4 else ["Gray"] * (bands - 1)
+        interps += ["Alpha"] * (bands - len(interps))
+    else:
+        interps = ["Gray"] * bands
     for b in range(1, bands + 1):
         parts.append(f'<VRTRasterBand dataType="{_GDAL_TYPES[dtype]}" band="{b}">')
         if nodata is not None:

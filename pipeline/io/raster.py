@@ -177,7 +177,11 @@ def _horizontal_unit(crs: ProjCRS) -> str:
 
 
 def inspect_raster(
-    path: Path, role: RasterRole, *, vertical_unit: VerticalUnit | None = None
+    path: Path,
+    role: RasterRole,
+    *,
+    vertical_unit: VerticalUnit | None = None,
+    band: int = 1,
 ) -> RasterInfo:
     """Open and check one input raster.
 
@@ -186,9 +190,12 @@ def inspect_raster(
     path:
         GeoTIFF (any GDAL raster) to check.
     role:
-        ``orthophoto`` (RGB/RGBA, uint8 or uint16) or ``dsm``/``dtm`` (elevations).
+        ``orthophoto`` (RGB/RGBA, uint8 or uint16), ``nir`` (near infrared in band ``band``,
+        uint8 or uint16) or ``dsm``/``dtm`` (elevations).
     vertical_unit:
         The workflow's ``inputs.vertical_unit``, used when the CRS does not state one.
+    band:
+        ``nir`` only: the 1-based band holding near infrared (``inputs.nir_band``).
 
     Raises
     ------
@@ -224,6 +231,8 @@ def inspect_raster(
         )
         if role == "orthophoto":
             return _inspect_imagery(src, path, common)
+        if role == "nir":
+            return _inspect_nir(src, path, common, band)
         return _inspect_elevation(src, path, crs, common, vertical_unit)
 
 
@@ -244,16 +253,45 @@ def _inspect_imagery(src: rasterio.DatasetReader, path: Path, common: dict) -> R
             "expected RGB or RGBA",
             path=path,
         )
-    preview, mask = _preview(src, path, list(dict.fromkeys(rgb)))
-    if not mask.any():
-        raise InputDataError("orthophoto holds no valid pixel (all masked or alpha 0)", path=path)
-    rescale = None
-    if dtype == "uint16":
-        # Percentile stretch to 8 bit; bounds come from the decimated preview (recorded).
-        values = np.asarray(preview.filled(0))[:, mask]
-        lo, hi = (float(v) for v in np.percentile(values, [0.5, 99.5]))
-        rescale = (lo, hi if hi > lo else lo + 1.0)
+    rescale = _imagery_rescale(src, path, rgb, "orthophoto")
     return RasterInfo(**common, rgb_bands=rgb, alpha_band=alpha, rescale=rescale)
+
+
+def _inspect_nir(src: rasterio.DatasetReader, path: Path, common: dict, band: int) -> RasterInfo:
+    dtype = src.dtypes[0]
+    if dtype not in ("uint8", "uint16"):
+        raise InputDataError(
+            f"near-infrared data type {dtype}; expected uint8 or uint16", path=path, field="nir"
+        )
+    if band > src.count:
+        raise InputDataError(
+            f"inputs.nir_band is {band} but the file has {src.count} band(s)",
+            path=path,
+            field="nir_band",
+        )
+    interp = list(src.colorinterp)
+    alpha = next((i + 1 for i, c in enumerate(interp) if c == ColorInterp.alpha), None)
+    if band == alpha:
+        raise InputDataError(
+            f"inputs.nir_band {band} is the alpha band", path=path, field="nir_band"
+        )
+    rescale = _imagery_rescale(src, path, (band,), "near-infrared image")
+    return RasterInfo(**common, rgb_bands=(band,), alpha_band=alpha, rescale=rescale)
+
+
+def _imagery_rescale(
+    src: rasterio.DatasetReader, path: Path, bands: tuple[int, ...], what: str
+) -> tuple[float, float] | None:
+    """Check ``bands`` hold a valid pixel; for uint16 the 8-bit stretch (low, high)."""
+    preview, mask = _preview(src, path, list(dict.fromkeys(bands)))
+    if not mask.any():
+        raise InputDataError(f"{what} holds no valid pixel (all masked or alpha 0)", path=path)
+    if src.dtypes[0] != "uint16":
+        return None
+    # Percentile stretch to 8 bit; bounds come from the decimated preview (recorded).
+    values = np.asarray(preview.filled(0))[:, mask]
+    lo, hi = (float(v) for v in np.percentile(values, [0.5, 99.5]))
+    return (lo, hi if hi > lo else lo + 1.0)
 
 
 def _inspect_elevation(

@@ -5,7 +5,7 @@ Rasters come in as a dict of arrays of one padded window on the working grid:
 ``ortho``  (4, H, W) uint8 RGBA, alpha 0 = nodata (or ``red``/``green``/``blue`` (H, W) uint8)
 ``ndsm``   (H, W) float32 metres above ground, nodata -9999 or NaN
 ``dsm``    (H, W) float32 metres (vertical datum of the survey), nodata -9999 or NaN
-``nir``    (H, W) uint8 or float, optional
+``nir``    (2, H, W) uint8 near infrared + alpha (0 = nodata), or (H, W) uint8 or float; optional
 
 :func:`layers_from_rasters` turns them into float32 layers with NaN as nodata;
 :func:`build_channels` derives the channels a card names at the pixel size of the layers:
@@ -73,11 +73,26 @@ def layers_from_rasters(rasters: Mapping[str, np.ndarray]) -> dict[str, np.ndarr
             layers[name] = band
     for name in SPECTRAL:
         if name in rasters and name not in layers:
-            layers[name] = _as_float(rasters[name], None)
+            band, ok = _band_and_alpha(rasters[name], name)
+            layers[name] = _as_float(band, None)
+            if ok is not None:
+                layers[name][~ok] = np.nan
     for name in ("ndsm", "dsm"):
         if name in rasters:
             layers[name] = _as_float(rasters[name])
     return layers
+
+
+def _band_and_alpha(a: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """A single-band layer (H, W), or (2, H, W) band + alpha -> (band, alpha > 0)."""
+    a = np.asarray(a)
+    if a.ndim == 2:
+        return a, None
+    if a.ndim == 3 and a.shape[0] == 2:
+        return a[0], a[1] > 0
+    raise UserInputError(
+        f"{name} must be (H, W) or (2, H, W) band + alpha, got shape {a.shape}", field=name
+    )
 
 
 def _nan_fill(a: np.ndarray, value: float = 0.0) -> np.ndarray:
@@ -97,6 +112,21 @@ def roughness_m(ndsm: np.ndarray) -> np.ndarray:
     z = _nan_fill(ndsm)
     dev = np.abs(z - cv2.blur(z, (3, 3)))
     return cv2.blur(dev, (3, 3))
+
+
+def ndvi(nir: np.ndarray, red: np.ndarray) -> np.ndarray:
+    """Normalised difference vegetation index ``(NIR - red) / (NIR + red)``, -1..1.
+
+    NaN where either band is NaN or both are 0 (any digital numbers of one image scale: the
+    index is unitless; uncalibrated aerial imagery sits lower than reflectances).
+    """
+    n = np.asarray(nir, dtype=np.float32)
+    r = np.asarray(red, dtype=np.float32)
+    total = n + r
+    with np.errstate(invalid="ignore", divide="ignore"):
+        index = (n - r) / total
+    index[total <= 0] = np.nan
+    return index
 
 
 def excess_green(red: np.ndarray, green: np.ndarray, blue: np.ndarray) -> np.ndarray:
@@ -190,8 +220,14 @@ def window_layers(
                     layers[name], valid[name] = ortho[i], ok
     for name in SPECTRAL:
         if name in rasters and name not in layers and (want is None or name in want):
-            layers[name] = _as_float(rasters[name], None)
-            valid[name] = np.isfinite(layers[name])
+            band, ok = _band_and_alpha(rasters[name], name)
+            if band.dtype == np.uint8:  # a view, like the ortho bands
+                layers[name], valid[name] = band, None if ok is None or ok.all() else ok
+            else:
+                layers[name] = _as_float(band, None)
+                if ok is not None:
+                    layers[name][~ok] = np.nan
+                valid[name] = np.isfinite(layers[name])
     for name in ("ndsm", "dsm"):
         if name in rasters and (want is None or name in want):
             a = np.asarray(rasters[name], dtype=np.float32)

@@ -7,6 +7,9 @@ Every cue is a soft gate in [0, 1] (a logistic step, so the fused value stays a 
     so edges stay sharp);
 ``g_veg = 1 - sigmoid((exg - exg_max) / exg_softness)``
     vegetation is green (excess green of chromatic coordinates; only with imagery);
+``g_ndvi = 1 - sigmoid((ndvi - ndvi_max) / ndvi_softness)``
+    vegetation reflects near infrared (NDVI = (NIR - red) / (NIR + red); only with a NIR
+    image; 1 where NIR or red is nodata);
 ``g_rough = 1 - sigmoid((rough - roughness_max_m) / (roughness_max_m / 4))``
     roofs are locally planar: ``rough`` is the median over ``roughness_window_m`` (2.25 m) of
     |nDSM - 3x3 median| (:func:`roughness_mad_m`), high in tree crowns and zero on planes,
@@ -16,12 +19,13 @@ Every cue is a soft gate in [0, 1] (a logistic step, so the fused value stays a 
     samples, which hid tree crowns (Montpellier: median 0.09 m in class-5 crowns there vs
     0.41 m on the 0.5 m samples; see docs/segmentation.md, "Real data").
 
-``fused``  ``p = p_model * g_height`` (``* g_rough`` if ``roughness_in_fused``, on by default:
-           the RGB model trained on samples calls real tree crowns buildings; ``* g_veg`` if
-           ``exg_in_fused``, off by default: the excess-green gate removed green roofs)
+``fused``  ``p = p_model * g_height`` (``* g_rough`` if ``roughness_in_fused`` and ``* g_ndvi``
+           if ``ndvi_in_fused``, both on by default: the RGB model trained on samples calls
+           real tree crowns buildings; ``* g_veg`` if ``exg_in_fused``, off by default: the
+           excess-green gate removed green roofs)
 ``model``  ``p = p_model``
-``rule``   ``p = g_height * g_rough * g_veg`` -- the nDSM rule for surveys without a model
-           or without imagery (then ``g_veg = 1``).
+``rule``   ``p = g_height * g_rough * g_veg * g_ndvi`` -- the nDSM rule for surveys without a
+           model or without imagery (then ``g_veg = g_ndvi = 1``).
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from collections.abc import Mapping
 import cv2
 import numpy as np
 
-from pipeline.segmentation.channels import _nan_fill, excess_green
+from pipeline.segmentation.channels import _nan_fill, excess_green, ndvi
 from pipeline.segmentation.params import SegmentParams
 
 
@@ -61,6 +65,16 @@ def vegetation_gate(layers: Mapping[str, np.ndarray], params: SegmentParams) -> 
         return None
     exg = excess_green(layers["red"], layers["green"], layers["blue"])
     return 1.0 - _sigmoid((exg - params.exg_max) / params.exg_softness)
+
+
+def ndvi_gate(layers: Mapping[str, np.ndarray], params: SegmentParams) -> np.ndarray | None:
+    """Soft ``ndvi <= ndvi_max`` gate (1 where NDVI is unknown), or None without NIR or off."""
+    if params.ndvi_max is None or not all(b in layers for b in ("nir", "red")):
+        return None
+    index = ndvi(layers["nir"], layers["red"])
+    g = 1.0 - _sigmoid((index - np.float32(params.ndvi_max)) / np.float32(params.ndvi_softness))
+    g[~np.isfinite(index)] = 1.0
+    return g
 
 
 def _median(a: np.ndarray, k: int) -> np.ndarray:
@@ -108,7 +122,7 @@ def model_grid_gates(
     gsd_m: float = 0.25,
     native: tuple[np.ndarray, float] | None = None,
 ) -> np.ndarray | None:
-    """Product of the gates on the model grid (vegetation, roughness), or None.
+    """Product of the gates on the model grid (vegetation, NDVI, roughness), or None.
 
     ``native``: optional (nDSM, pixel size m) of the working grid. When it is coarser than the
     model grid, the roughness gate is computed there and resized (bilinear) to the model grid:
@@ -117,7 +131,10 @@ def model_grid_gates(
     1-sample corner or ridge, and on a 2 m grid (Alexandria) every corner of a house was
     "rough"; coarser grids keep the model-grid gate (which then passes nearly everything).
     """
-    gates = [vegetation_gate(layers, params) if rule or params.exg_in_fused else None]
+    gates = [
+        vegetation_gate(layers, params) if rule or params.exg_in_fused else None,
+        ndvi_gate(layers, params) if rule or params.ndvi_in_fused else None,
+    ]
     if rule or params.roughness_in_fused:
         ndsm = layers["ndsm"]
         if (

@@ -36,6 +36,17 @@ class SegmentParams(BaseModel):
         description="Apply the excess-green gate to the model too (always used by the rule); "
         "off: the model sees the colours, and the gate removed green roofs.",
     )
+    ndvi_max: float | None = Field(
+        0.1,
+        description="NDVI gate centre, with a near-infrared image: vegetation above it "
+        "(0.1: the upper end of non-vegetated surfaces); None = no gate.",
+    )
+    ndvi_softness: float = Field(0.025, gt=0.0)
+    ndvi_in_fused: bool = Field(
+        True,
+        description="Apply the NDVI gate to the model too (always used by the rule): the RGB "
+        "model calls real tree crowns buildings, and NIR separates them (docs/segmentation.md).",
+    )
     roughness_max_m: float | None = Field(
         0.15, description="Roughness gate centre (windowed median), metres; None = no gate."
     )

@@ -30,6 +30,7 @@ from affine import Affine
 from pipeline.errors import UserInputError
 from pipeline.segmentation.card import ModelCard
 from pipeline.segmentation.channels import (
+    SPECTRAL,
     MissingChannelError,
     layers_from_rasters,
     window_layers,
@@ -195,6 +196,8 @@ def segment_window(
         needed = {"ndsm"} | {s for c in card.channel_names for s in _derived_sources(c)}
         if params.exg_max is not None:
             needed |= {"red", "green", "blue"}
+        if params.ndvi_max is not None and "nir" in rasters:
+            needed |= {"nir", "red"}
         if "dsm_slope" in card.channel_names:
             needed.add("dsm")
         layers, valid = window_layers(rasters, sorted(needed))
@@ -203,7 +206,7 @@ def segment_window(
         # full-resolution validity: nDSM, plus the imagery the model reads
         valid_w = valid["ndsm"]
         if not rule:
-            for name in ("red", "green", "blue"):
+            for name in SPECTRAL:
                 v = valid.get(name)
                 if name in card.channel_names and v is not None:
                     valid_w = v if valid_w is None else valid_w & v

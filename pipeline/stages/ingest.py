@@ -10,7 +10,8 @@
 3. One task per layer streams the chunks into a Cloud Optimized GeoTIFF.
 
 Elevations are float32 metres with nodata :data:`~pipeline.constants.ELEVATION_NODATA`;
-the orthophoto is RGBA uint8 (alpha 0 = no data); ``dtm_interpolated`` is uint8 (1 = no ground
+the orthophoto is RGBA uint8 (alpha 0 = no data), the near-infrared image NIR + alpha uint8;
+``dtm_interpolated`` is uint8 (1 = no ground
 point in the cell, value interpolated; 255 = nodata); ``classes`` is the majority ASPRS class
 (uint8, 0 = no point).
 """
@@ -51,12 +52,16 @@ __all__ = ["LAYERS", "IngestStage", "Survey", "prepare_survey"]
 #: Chunk files are read once, by the COG step: compress them fast (zstd level 1).
 INTERMEDIATE: dict[str, Any] = {"compression": "zstd", "compression_level": 1}
 
+#: Imagery layers: colour bands + an alpha band (0 = no data).
+IMAGERY = frozenset({"ortho", "nir"})
+
 #: Layers whose overviews take a value, not an average.
 CATEGORICAL = frozenset({"classes", "dtm_interpolated"})
 
 #: Output layers: role -> (file under OUT, bands, dtype, nodata).
 LAYERS: dict[str, tuple[str, int, str, float | None]] = {
     "ortho": ("rasters/ortho.tif", 4, "uint8", None),
+    "nir": ("rasters/nir.tif", 2, "uint8", None),
     "dsm": ("rasters/dsm.tif", 1, "float32", ELEVATION_NODATA),
     "dtm": ("rasters/dtm.tif", 1, "float32", ELEVATION_NODATA),
     "ndsm": ("rasters/ndsm.tif", 1, "float32", ELEVATION_NODATA),
@@ -113,15 +118,16 @@ def _warp_imagery(
     with rasterio.open(source["path"]) as src:
         method = _imagery_resampling(resampling, min(source["resolution"]), grid.resolution_m)
         with _warped(src, source, grid, resampling=method) as vrt:
-            rgb = vrt.read(list(source["rgb_bands"]), window=window)
+            bands = vrt.read(list(source["rgb_bands"]), window=window)
             valid = vrt.dataset_mask(window=window) > 127
     if source["rescale"] is not None:
         lo, hi = source["rescale"]
-        rgb = np.clip((rgb.astype("float32") - lo) * (255.0 / (hi - lo)), 0, 255)
-        rgb = np.rint(rgb)
-    out = np.zeros((4, *valid.shape), dtype="uint8")
-    out[:3] = np.where(valid, rgb, 0)
-    out[3] = np.where(valid, 255, 0)
+        bands = np.clip((bands.astype("float32") - lo) * (255.0 / (hi - lo)), 0, 255)
+        bands = np.rint(bands)
+    n = bands.shape[0]
+    out = np.zeros((n + 1, *valid.shape), dtype="uint8")
+    out[:n] = np.where(valid, bands, 0)
+    out[n] = np.where(valid, 255, 0)
     return out
 
 
@@ -134,7 +140,7 @@ def _write_layer(path: str, data: np.ndarray, wg: WorkingGrid, transform: Any, l
         crs_wkt=wg.crs,
         transform=transform,
         nodata=nodata,
-        alpha=layer == "ortho",
+        alpha=layer in IMAGERY,
         **INTERMEDIATE,
     )
 
@@ -167,9 +173,11 @@ def ingest_chunk(
                     )
                 else:
                     elevation[layer] = np.ma.masked_invalid(pc[layer])
-            rgba = None
+            rgba = nir = None
             if "orthophoto" in sources:
                 rgba = _warp_imagery(sources["orthophoto"], wg, win, params["imagery_resampling"])
+            if "nir" in sources:
+                nir = _warp_imagery(sources["nir"], wg, win, params["imagery_resampling"])
     except rasterio.errors.RasterioIOError as exc:
         raise InputIOError(f"read failed while warping window {window} (GDAL: {exc})") from None
     elevation["ndsm"] = elevation["dsm"] - elevation["dtm"]
@@ -182,6 +190,9 @@ def ingest_chunk(
     if rgba is not None:
         counts["ortho"] = int(np.count_nonzero(rgba[3]))
         _write_layer(outputs["ortho"], rgba, wg, transform, "ortho")
+    if nir is not None:
+        counts["nir"] = int(np.count_nonzero(nir[1]))
+        _write_layer(outputs["nir"], nir, wg, transform, "nir")
     if "dtm_interpolated" in outputs:
         flag = np.where(np.ma.getmaskarray(elevation["dtm"]), 255, pc["dtm_interpolated"])
         counts["dtm_interpolated"] = int(np.count_nonzero(flag == 1))
@@ -209,7 +220,7 @@ def ingest_mosaic(
         dtype=dtype,
         bands=bands,
         nodata=nodata,
-        alpha=layer == "ortho",
+        alpha=layer in IMAGERY,
         resample="nearest" if layer in CATEGORICAL else "average",
         compression=params["compression"],
         blocksize=params["cog_blocksize_px"],

@@ -70,6 +70,10 @@ def segment_tile_size_m(workflow_tile_m: float, min_tile_m: float = 200.0) -> fl
     return workflow_tile_m * k
 
 
+#: Imagery layers are read with their alpha band (0 = nodata).
+_IMAGERY_BANDS = {"ortho": [1, 2, 3, 4], "nir": [1, 2]}
+
+
 def _read(path: str, window: Window, bands: list[int] | None = None) -> np.ndarray:
     with rasterio.open(path) as src:
         return src.read(bands if bands else 1, window=window)
@@ -116,16 +120,21 @@ def segment_tile(
     lib = stage.library_params()
     pwin, cwin = Window(*padded), Window(*core)
     available = (["red", "green", "blue"] if "ortho" in rasters else []) + [
-        n for n in ("ndsm", "dsm") if n in rasters
+        n for n in ("nir", "ndsm", "dsm") if n in rasters
     ]
     card, session = select_model(available, stage.model, params=lib)
-    # segment_window reads the DSM only for a dsm_slope channel: skip decoding it otherwise
-    # (a third of the window's bytes)
-    wanted = {n for n in rasters if n != "dsm" or "dsm_slope" in card.channel_names}
+    # segment_window reads the DSM only for a dsm_slope channel and NIR only for a nir channel
+    # or the NDVI gate: skip decoding them otherwise (the DSM is a third of the window's bytes)
+    skip = set()
+    if "dsm_slope" not in card.channel_names:
+        skip.add("dsm")
+    if "nir" not in card.channel_names and lib.ndvi_max is None:
+        skip.add("nir")
+    wanted = set(rasters) - skip
     lap("load_model")
     with rasterio.Env(**GDAL_ENV):
         arrays = {
-            name: _read(path, pwin, [1, 2, 3, 4] if name == "ortho" else None)
+            name: _read(path, pwin, _IMAGERY_BANDS.get(name))
             for name, path in rasters.items()
             if name in wanted
         }
@@ -300,7 +309,9 @@ class SegmentStage:
         grid = ctx.survey.grid
         stage = ctx.workflow.stages.segment
         params = stage.model_dump(mode="json")
-        rasters = {r: str(ctx.path(r)) for r in ("ortho", "ndsm", "dsm") if r in ctx.artifacts}
+        rasters = {
+            r: str(ctx.path(r)) for r in ("ortho", "nir", "ndsm", "dsm") if r in ctx.artifacts
+        }
         overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
         tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m, stage.min_tile_m)
         tiles = make_tiles(grid, tile_size_m=tile_size, overlap_m=overlap)

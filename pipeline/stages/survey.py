@@ -29,7 +29,7 @@ from pipeline.types import BBox
 class Survey:
     """Checked inputs and the working grid: everything later stages need to know up front.
 
-    ``rasters`` maps GeoTIFF roles (orthophoto, dsm, dtm) to their checks; ``point_cloud`` is
+    ``rasters`` maps GeoTIFF roles (orthophoto, nir, dsm, dtm) to their checks; ``point_cloud`` is
     the scanned LAS/LAZ survey, which supplies every elevation layer no GeoTIFF gives.
     """
 
@@ -45,6 +45,8 @@ class Survey:
         """Output layer roles, in writing order."""
         layers = ["dsm", "dtm", "ndsm"]
         pc = self.point_cloud
+        if "nir" in self.rasters:
+            layers.insert(0, "nir")
         if "orthophoto" in self.rasters or (pc is not None and pc.has_rgb):
             layers.insert(0, "ortho")
         if pc is not None:
@@ -234,10 +236,12 @@ def prepare_survey(
     """
     inputs = workflow.inputs
     infos = []
-    for role in ("orthophoto", "dsm", "dtm"):
+    for role in ("orthophoto", "nir", "dsm", "dtm"):
         path = getattr(inputs, role)
         if path is not None:
-            infos.append(inspect_raster(path, role, vertical_unit=inputs.vertical_unit))
+            infos.append(
+                inspect_raster(path, role, vertical_unit=inputs.vertical_unit, band=inputs.nir_band)
+            )
     pc, pc_params = _scan_point_clouds(workflow)
     others = {}
     if inputs.records is not None:
