@@ -81,7 +81,7 @@ def synthetic(a: argparse.Namespace) -> list[dict]:
 
 def _read_out(out: Path) -> tuple[dict, object, str]:
     r = {}
-    for name in ("ortho", "nir", "ndsm", "dsm"):
+    for name in ("ortho", "nir", "ndsm", "dsm", "multi_return"):
         p = out / "rasters" / f"{name}.tif"
         if p.exists():
             with rasterio.open(p) as src:  # imagery with its alpha band, as the stage reads it

@@ -23,6 +23,7 @@ ArtifactRole = Literal[
     "ndsm",
     "dtm_interpolated",
     "classes",
+    "multi_return",
     "tiles",
     "buildings",
     "building_probability",

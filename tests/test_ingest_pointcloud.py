@@ -54,7 +54,9 @@ def test_point_cloud_survey_gives_every_layer(tmp_path: Path) -> None:
     wf = _lidar_survey(tmp_path / "s")
     res = run_workflow(wf, RunOptions(workers=2, stages="ingest"))
     m = res.manifest
-    assert set(m.artifacts) >= {"ortho", "dsm", "dtm", "ndsm", "dtm_interpolated", "classes"}
+    assert set(m.artifacts) >= {
+        "ortho", "dsm", "dtm", "ndsm", "dtm_interpolated", "classes", "multi_return"
+    }  # fmt: skip
     assert m.working_crs == "EPSG:2154"
     assert {i.role for i in m.inputs} == {"point_cloud"}
     with rasterio.open(res.out_dir / m.artifacts["dtm"]) as dtm:
@@ -72,6 +74,10 @@ def test_point_cloud_survey_gives_every_layer(tmp_path: Path) -> None:
         roof = ndsm.read(1, window=w, masked=True)
         assert roof.count() == roof.size and abs(float(np.ma.median(roof)) - 7.0) < 0.2
         assert (classes.read(1, window=w) == 6).mean() > 0.95
+    with rasterio.open(res.out_dir / m.artifacts["multi_return"]) as split:
+        # single-return pulses only (the synthetic cloud): share 0 wherever a pulse landed
+        share = split.read(1, masked=True)
+        assert share.count() > 0.9 * share.size and float(share.max()) == 0.0
 
 
 def test_result_does_not_depend_on_the_chunking(tmp_path: Path) -> None:
@@ -81,7 +87,7 @@ def test_result_does_not_depend_on_the_chunking(tmp_path: Path) -> None:
     b = run_workflow(
         _lidar_survey(tmp_path / "b", chunk_px=1024), RunOptions(workers=2, stages="ingest")
     )
-    for layer in ("dsm", "classes", "ortho"):
+    for layer in ("dsm", "classes", "ortho", "multi_return"):
         with (
             rasterio.open(a.out_dir / a.manifest.artifacts[layer]) as ra,
             rasterio.open(b.out_dir / b.manifest.artifacts[layer]) as rb,

@@ -92,3 +92,36 @@ def test_nir_layer_removes_a_smooth_crown_the_ndsm_rule_keeps() -> None:
         {**base, "nir": nir}, transform, "EPSG:32633", card=card, session=session
     )
     assert len(again) == 2
+
+
+def test_split_pulse_gate_stops_crowns_and_ignores_roof_edges() -> None:
+    """The lidar gate: a crown of split pulses is vegetation; a roof whose 1-cell edge band
+    splits pulses (footprints straddling roof and ground) and cells without a pulse pass."""
+    from pipeline.segmentation.fusion import model_grid_gates, multi_return_gate
+    from pipeline.segmentation.params import SegmentParams
+
+    gsd = 0.5
+    share = np.zeros((60, 60), np.float32)
+    share[10:30, 10:30] = 0.0
+    share[10:30, [10, 29]] = share[[10, 29], 10:30] = 1.0  # the roof's edge band
+    share[35:55, 35:55] = 0.6  # crown
+    share[15:20, 15:20] = np.nan  # no pulse landed
+    g = multi_return_gate(share, SegmentParams(), gsd)
+    assert float(g[11:29, 11:29].min()) > 0.99  # roof incl. its edge and the empty cells
+    assert float(g[37:53, 37:53].max()) < 0.01  # crown
+    assert multi_return_gate(share, SegmentParams(multi_return_max=None), gsd) is None
+    # resized to a finer model grid; only in the rule unless multi_return_in_fused
+    ndsm = np.full((120, 120), 5.0, np.float32)
+    p = SegmentParams(roughness_max_m=None)
+    fused = model_grid_gates(
+        {"ndsm": ndsm}, p, rule=False, gsd_m=0.25, native=(ndsm[::2, ::2], gsd), multi_return=share
+    )
+    assert fused.shape == ndsm.shape and float(fused[80:100, 80:100].max()) < 0.01
+    off = p.model_copy(update={"multi_return_in_fused": False})
+    assert (
+        model_grid_gates(
+            {"ndsm": ndsm}, off, rule=False, gsd_m=0.25, native=(ndsm[::2, ::2], gsd),
+            multi_return=share,
+        )
+        is None
+    )  # fmt: skip

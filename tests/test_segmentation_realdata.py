@@ -1,8 +1,9 @@
 """Building segmentation on the real surveys (issue 4 targets), read from ``shared_data``.
 
 Delft: AHN3 lidar without colour (the nDSM path; labels: class-6 points and BGT footprints).
-Montpellier tile 77055_627760: BD ORTHO RGB + LiDAR HD (the RGB + nDSM path; labels: class 6).
-Rasters are made here from the LAZ files at 0.5 m with the point-cloud stage's functions.
+Montpellier tile 77055_627760: BD ORTHO RGB and IRC + LiDAR HD (the RGB + nDSM path; labels:
+class 6). Delft's rasters are made here from the LAZ files at 0.5 m with the point-cloud stage's
+functions; Montpellier's by ``workflows/montpellier.yaml`` (ingest, tile, segment).
 
 Measured values and the issue's targets are in docs/segmentation.md ("Real data"). Asserted
 are only behaviours the code meets (with a small margin below the measured value); the unmet
@@ -60,7 +61,7 @@ def delft(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
     )
     ndsm = (r.dsm - r.dtm).astype(np.float32)
     crs = grid.crs if isinstance(grid.crs, str) else str(grid.crs)
-    rasters = {"ndsm": ndsm, "dsm": r.dsm.astype(np.float32)}
+    rasters = {"ndsm": ndsm, "dsm": r.dsm.astype(np.float32), "multi_return": r.multi_return_share}
     card, gdf, prob = _segment(rasters, grid.transform, crs)
     truth, mask, tt = _class6_truth(r.classes, grid.transform, crs, tmp_path_factory.mktemp("d"))
     return {
@@ -96,7 +97,7 @@ def test_delft_ids_are_stable_on_rerun(delft: dict) -> None:
 
 
 @pytest.mark.xfail(
-    strict=True, reason="issue target object F1 >= 0.90 vs class 6 not met (0.62; 0.82 >= 15 m2)"
+    strict=True, reason="issue target object F1 >= 0.90 vs class 6 not met (0.61; 0.81 >= 15 m2)"
 )
 def test_delft_object_f1_target_class6(delft: dict) -> None:
     from pipeline.evaluation import evaluate
@@ -150,105 +151,92 @@ def test_delft_object_f1_target_bgt(delft: dict) -> None:
 
 @pytest.fixture(scope="module")
 def montpellier(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    import rasterio
-    from rasterio.warp import Resampling, reproject
-
-    from pipeline.pointcloud.accuracy import _rasterise_aligned
-    from pipeline.pointcloud.params import PointCloudParams
-    from pipeline.pointcloud.reader import scan_point_clouds
-
-    folder = shared_data / "montpellier"
-    with rasterio.open(folder / "reference" / f"dsm_{MONTPELLIER_TILE}_50cm.tif") as ref:
-        transform, shape, crs = ref.transform, ref.shape, ref.crs.to_wkt()
-    survey = scan_point_clouds(sorted(folder.glob("*.laz")), crs_override=None)
-    r = _rasterise_aligned(survey, transform, shape, crs, PointCloudParams())
-    rgb = np.zeros((3, *shape), np.float32)
-    with rasterio.open(folder / f"ortho_rgb_{MONTPELLIER_TILE}_20cm.tif") as src:
-        for b in range(3):  # nodata 255 (BD ORTHO); areas average onto the 0.5 m grid
-            reproject(
-                src.read(b + 1).astype(np.float32),
-                rgb[b],
-                src_transform=src.transform,
-                src_crs=crs,  # a non-authority WKT equivalent to Lambert-93
-                src_nodata=255,
-                dst_transform=transform,
-                dst_crs=crs,
-                dst_nodata=np.nan,
-                resampling=Resampling.average,
-            )
-    ok = np.isfinite(rgb).all(0)
-    ortho = np.zeros((4, *shape), np.uint8)
-    ortho[:3] = np.nan_to_num(rgb, nan=0).round().clip(0, 255).astype(np.uint8)
-    ortho[3] = np.where(ok, 255, 0)
-    ndsm = (r.dsm - r.dtm).astype(np.float32)
-    rasters = {"ortho": ortho, "ndsm": ndsm, "dsm": r.dsm.astype(np.float32)}
-    card, gdf, _ = _segment(rasters, transform, crs)
-    truth, mask, tt = _class6_truth(r.classes, transform, crs, tmp_path_factory.mktemp("m"))
-    return {
-        "rasters": rasters,
-        "transform": transform,
-        "crs": crs,
-        "card": card,
-        "gdf": gdf,
-        "truth": truth,
-        "truth_mask": (mask, tt),
-        "valid": (np.isfinite(ndsm), transform),
-    }
-
-
-def test_montpellier_rgb_path_finds_every_building_over_50m2(montpellier: dict) -> None:
-    from pipeline.evaluation import evaluate
-
-    assert montpellier["card"].name == "building-rgbn-unet8"  # imagery present: RGB + nDSM
-    m = montpellier
-    rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
-    assert rep.large.n >= 1 and rep.large.detected == rep.large.n, rep.large  # issue target
-
-
-def test_montpellier_rgb_path_roughness_gate_removes_tree_crowns(montpellier: dict) -> None:
-    """The RGB model calls real tree crowns buildings; the fused roughness gate, on the 0.5 m
-    nDSM samples, removes most of them: pixel IoU measured 0.66-0.67 (0.475 without the gate)."""
-    from pipeline.evaluation import evaluate
-
-    m = montpellier
-    rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
-    assert rep.pixel.iou >= 0.62 and rep.pixel.recall >= 0.95, rep.pixel
-
-
-def test_montpellier_workflow_with_nir_meets_the_pixel_iou_target(
-    shared_data: Path, tmp_path: Path
-) -> None:
-    """The issue target (pixel IoU >= 0.85, RGB + nDSM path) through the real workflow:
-    ingest of the LAZ tiles, the RGB orthophoto and the colour-infrared one of the same
-    flight (``inputs.nir``), then segment. The NDVI gate removes the tree crowns that the
-    RGB model and the roughness gate keep: measured 0.912 (0.670 without ``nir``)."""
+    """``workflows/montpellier.yaml`` through ingest, tile and segment (its LAZ tiles, the RGB
+    orthophoto and the colour-infrared one as ``inputs.nir``), and its working-grid rasters."""
     import geopandas as gpd
     import rasterio
 
-    from pipeline.evaluation import evaluate, footprints_from_class_raster
+    from pipeline.evaluation import footprints_from_class_raster
     from pipeline.runner import RunOptions, run_workflow
 
     workflow = Path(__file__).parents[1] / "workflows" / "montpellier.yaml"
-    res = run_workflow(workflow, RunOptions(out=tmp_path, workers=1, stages="ingest,tile,segment"))
-    assert "nir" in res.manifest.artifacts
-    gdf = gpd.read_file(res.out_dir / res.manifest.artifacts["buildings"])
-    truth, mask, tt = footprints_from_class_raster(res.out_dir / "rasters" / "classes.tif")
-    with rasterio.open(res.out_dir / "rasters" / "ndsm.tif") as src:
-        valid = (src.read_masks(1) > 0, src.transform)
-    rep = evaluate(gdf, truth, truth_mask=(mask, tt), valid=valid)
-    assert rep.pixel.iou >= 0.85, rep.pixel  # issue target
-    assert rep.large.n >= 1 and rep.large.detected == rep.large.n, rep.large
+    out = tmp_path_factory.mktemp("montpellier")
+    res = run_workflow(workflow, RunOptions(out=out, workers=1, stages="ingest,tile,segment"))
+    rasters = {}
+    for role in ("ortho", "nir", "ndsm", "dsm", "multi_return"):
+        with rasterio.open(out / res.manifest.artifacts[role]) as src:
+            rasters[role] = src.read() if role in ("ortho", "nir") else src.read(1)
+            transform, crs = src.transform, src.crs.to_wkt()
+    truth, mask, tt = footprints_from_class_raster(out / "rasters" / "classes.tif")
+    return {
+        "manifest": res.manifest,
+        "rasters": rasters,
+        "transform": transform,
+        "crs": crs,
+        "gdf": gpd.read_file(out / res.manifest.artifacts["buildings"]),
+        "truth": truth,
+        "truth_mask": (mask, tt),
+        "valid": (rasters["ndsm"] != -9999.0, transform),
+    }
 
 
-@pytest.mark.xfail(strict=True, reason="issue target object F1 >= 0.90 not met (0.14, rule)")
-def test_montpellier_ndsm_path_object_f1_target(montpellier: dict) -> None:
+def _montpellier_eval(m: dict, drop: tuple[str, ...], model: str | None = None):  # noqa: ANN202
+    """Segment the workflow's rasters without the layers ``drop`` (default model selection)."""
     from pipeline.evaluation import evaluate
     from pipeline.segmentation import load_model
-    from pipeline.segmentation.tiles import segment_arrays
+
+    rasters = {k: v for k, v in m["rasters"].items() if k not in drop}
+    if model is None:
+        card, gdf, _ = _segment(rasters, m["transform"], m["crs"])
+    else:
+        from pipeline.segmentation.tiles import segment_arrays
+
+        card, session = load_model(model)
+        gdf, _ = segment_arrays(rasters, m["transform"], m["crs"], card=card, session=session)
+    rep = evaluate(gdf, m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
+    return card, rep
+
+
+def test_montpellier_workflow_meets_the_pixel_iou_target(montpellier: dict) -> None:
+    """The issue target (pixel IoU >= 0.85, RGB + nDSM path) through the real workflow. The
+    NDVI gate (near infrared of the same flight) and the lidar's split-pulse gate remove the
+    tree crowns that the RGB model and the roughness gate keep: measured 0.896."""
+    from pipeline.evaluation import evaluate
 
     m = montpellier
-    rasters = {k: v for k, v in m["rasters"].items() if k not in ("ortho", "nir")}
-    card, session = load_model("ndsm-rule")
-    gdf, _ = segment_arrays(rasters, m["transform"], m["crs"], card=card, session=session)
-    rep = evaluate(gdf, m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
+    assert {"nir", "multi_return"} <= set(m["manifest"].artifacts)
+    assert (m["gdf"].source == "building-rgbn-unet8/1.1.0").all()  # imagery: RGB + nDSM
+    rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
+    assert rep.pixel.iou >= 0.85, rep.pixel  # issue target
+    assert rep.large.n >= 1 and rep.large.detected == rep.large.n, rep.large  # issue target
+
+
+def test_montpellier_each_vegetation_gate_removes_tree_crowns(montpellier: dict) -> None:
+    """Fused RGB + nDSM pixel IoU by the vegetation cues present, measured: roughness gate only
+    0.670 (0.475 without it), + split-pulse share 0.850, + NDVI only 0.912."""
+    m = montpellier
+    _, rough_only = _montpellier_eval(m, ("nir", "multi_return"))
+    _, with_returns = _montpellier_eval(m, ("nir",))
+    _, with_ndvi = _montpellier_eval(m, ("multi_return",))
+    assert rough_only.pixel.iou >= 0.62 and rough_only.pixel.recall >= 0.95, rough_only.pixel
+    assert with_returns.pixel.iou >= 0.82, with_returns.pixel
+    assert with_ndvi.pixel.iou >= 0.88, with_ndvi.pixel
+    for rep in (rough_only, with_returns, with_ndvi):
+        assert rep.large.detected == rep.large.n >= 1, rep.large
+
+
+def test_montpellier_ndsm_path_split_pulse_gate_removes_tree_crowns(montpellier: dict) -> None:
+    """The nDSM rule (no imagery): the split-pulse gate takes pixel IoU 0.606 -> 0.808 and the
+    tree-crown false positives 9 -> 2 (measured); every building > 50 m2 is still found."""
+    m = montpellier
+    _, without = _montpellier_eval(m, ("ortho", "nir", "multi_return"), "ndsm-rule")
+    _, with_returns = _montpellier_eval(m, ("ortho", "nir"), "ndsm-rule")
+    assert with_returns.pixel.iou >= 0.78 and without.pixel.iou < 0.65, (with_returns, without)
+    assert with_returns.objects.n_predicted < without.objects.n_predicted
+    assert with_returns.large.detected == with_returns.large.n >= 1, with_returns.large
+
+
+@pytest.mark.xfail(strict=True, reason="issue target object F1 >= 0.90 not met (0.29, rule)")
+def test_montpellier_ndsm_path_object_f1_target(montpellier: dict) -> None:
+    _, rep = _montpellier_eval(montpellier, ("ortho", "nir"), "ndsm-rule")
     assert rep.objects.f1 >= 0.90

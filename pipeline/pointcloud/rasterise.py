@@ -2,9 +2,9 @@
 
 Per window: DSM (percentile of returns near cell centres, small gaps filled), DTM (linear TIN
 of ground points at cell centres, with the mask of cells that had no ground point), mean RGB
-orthophoto (when the cloud has colour) and the majority class. Every product of a core cell
-depends only on points within ``params.required_overlap_m()`` of it, except DTM holes wider
-than that (see ``docs/pointcloud.md``).
+orthophoto (when the cloud has colour), the majority class and the share of split pulses.
+Every product of a core cell depends only on points within ``params.required_overlap_m()`` of
+it, except DTM holes wider than that (see ``docs/pointcloud.md``).
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from pipeline.pointcloud.fill import fill_small_gaps, tin_interpolate
 from pipeline.pointcloud.ground import ground_points_by_filter
 from pipeline.pointcloud.params import PointCloudParams
 from pipeline.pointcloud.reader import PointCloudSurvey
+from pipeline.pointcloud.returns import multi_return_share
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,6 +55,11 @@ class PointCloudRasters:
         Points per cell (all, withheld excluded), uint16 saturated.
     ground_source:
         ``"classes"`` or ``"filter"``.
+    multi_return_share:
+        float32 share (0-1) of the pulses first hitting the cell that had more than one return
+        (:func:`~pipeline.pointcloud.returns.multi_return_share`, first returns, withheld and
+        noise excluded); NaN where no such pulse. High in tree crowns, ~0 on roofs; 0
+        everywhere for clouds without return information. None when not computed.
     """
 
     dsm: np.ndarray
@@ -65,6 +71,7 @@ class PointCloudRasters:
     classes: np.ndarray
     point_count: np.ndarray
     ground_source: str
+    multi_return_share: np.ndarray | None = None
 
 
 def ground_source(survey: PointCloudSurvey, params: PointCloudParams) -> str:
@@ -161,6 +168,7 @@ def rasterise_records(
         classes=classes,
         point_count=np.minimum(count, np.iinfo(np.uint16).max).astype(np.uint16),
         ground_source=source,
+        multi_return_share=multi_return_share(records, shape, returns="first"),
     )
 
 

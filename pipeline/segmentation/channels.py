@@ -6,6 +6,7 @@ Rasters come in as a dict of arrays of one padded window on the working grid:
 ``ndsm``   (H, W) float32 metres above ground, nodata -9999 or NaN
 ``dsm``    (H, W) float32 metres (vertical datum of the survey), nodata -9999 or NaN
 ``nir``    (2, H, W) uint8 near infrared + alpha (0 = nodata), or (H, W) uint8 or float; optional
+``multi_return``  (H, W) float32 share of split lidar pulses 0..1, nodata -9999 or NaN; optional
 
 :func:`layers_from_rasters` turns them into float32 layers with NaN as nodata;
 :func:`build_channels` derives the channels a card names at the pixel size of the layers:
@@ -228,7 +229,7 @@ def window_layers(
                 if ok is not None:
                     layers[name][~ok] = np.nan
                 valid[name] = np.isfinite(layers[name])
-    for name in ("ndsm", "dsm"):
+    for name in ("ndsm", "dsm", "multi_return"):
         if name in rasters and (want is None or name in want):
             a = np.asarray(rasters[name], dtype=np.float32)
             bad = ~np.isfinite(a) | (a == np.float32(NODATA_M))

@@ -10,6 +10,10 @@ Every cue is a soft gate in [0, 1] (a logistic step, so the fused value stays a 
 ``g_ndvi = 1 - sigmoid((ndvi - ndvi_max) / ndvi_softness)``
     vegetation reflects near infrared (NDVI = (NIR - red) / (NIR + red); only with a NIR
     image; 1 where NIR or red is nodata);
+``g_multi = 1 - sigmoid((split - multi_return_max) / multi_return_softness)``
+    lidar pulses are split by leaves and branches, not by roofs: ``split`` is the median over
+    ``multi_return_window_m`` (2.5 m) of the cells' share of split pulses (the ingest's
+    ``multi_return`` layer of point-cloud surveys), on the working grid; only with that layer;
 ``g_rough = 1 - sigmoid((rough - roughness_max_m) / (roughness_max_m / 4))``
     roofs are locally planar: ``rough`` is the median over ``roughness_window_m`` (2.25 m) of
     |nDSM - 3x3 median| (:func:`roughness_mad_m`), high in tree crowns and zero on planes,
@@ -19,13 +23,14 @@ Every cue is a soft gate in [0, 1] (a logistic step, so the fused value stays a 
     samples, which hid tree crowns (Montpellier: median 0.09 m in class-5 crowns there vs
     0.41 m on the 0.5 m samples; see docs/segmentation.md, "Real data").
 
-``fused``  ``p = p_model * g_height`` (``* g_rough`` if ``roughness_in_fused`` and ``* g_ndvi``
-           if ``ndvi_in_fused``, both on by default: the RGB model trained on samples calls
-           real tree crowns buildings; ``* g_veg`` if ``exg_in_fused``, off by default: the
-           excess-green gate removed green roofs)
+``fused``  ``p = p_model * g_height`` (``* g_rough``, ``* g_ndvi`` and ``* g_multi`` if
+           ``roughness_in_fused``, ``ndvi_in_fused``, ``multi_return_in_fused``, on by
+           default: the RGB model trained on samples calls real tree crowns buildings;
+           ``* g_veg`` if ``exg_in_fused``, off by default: the excess-green gate removed
+           green roofs)
 ``model``  ``p = p_model``
-``rule``   ``p = g_height * g_rough * g_veg * g_ndvi`` -- the nDSM rule for surveys without a
-           model or without imagery (then ``g_veg = g_ndvi = 1``).
+``rule``   ``p = g_height * g_rough * g_veg * g_ndvi * g_multi`` -- the nDSM rule for surveys
+           without a model or without imagery (a gate without its layer is 1).
 """
 
 from __future__ import annotations
@@ -77,6 +82,22 @@ def ndvi_gate(layers: Mapping[str, np.ndarray], params: SegmentParams) -> np.nda
     return g
 
 
+def multi_return_gate(share: np.ndarray, params: SegmentParams, gsd_m: float) -> np.ndarray | None:
+    """Soft gate on the window median of the split-pulse share (pixels of ``gsd_m``), or None.
+
+    Cells without a pulse (NaN) count as 0 (no evidence of vegetation). The median ignores the
+    band of split pulses along roof edges and steps, where a footprint straddles roof and
+    ground (about one 0.5 m cell wide).
+    """
+    if params.multi_return_max is None:
+        return None
+    k = _window_px(params.multi_return_window_m, gsd_m)
+    q = np.rint(np.clip(_nan_fill(share), 0.0, 1.0) * 250.0).astype(np.uint8)
+    split = cv2.medianBlur(q, k).astype(np.float32) / np.float32(250.0)
+    centre, s = np.float32(params.multi_return_max), np.float32(params.multi_return_softness)
+    return 1.0 - _sigmoid((split - centre) / s)
+
+
 def _median(a: np.ndarray, k: int) -> np.ndarray:
     # cv2's float median is limited to 5 px; larger windows on uint8 centimetres (<= 2.55 m)
     if k <= 5:
@@ -121,6 +142,7 @@ def model_grid_gates(
     rule: bool,
     gsd_m: float = 0.25,
     native: tuple[np.ndarray, float] | None = None,
+    multi_return: np.ndarray | None = None,
 ) -> np.ndarray | None:
     """Product of the gates on the model grid (vegetation, NDVI, roughness), or None.
 
@@ -130,6 +152,8 @@ def model_grid_gates(
     native samples (pixels up to ~0.6 m for 2.25 m): with 3 the window median cannot remove a
     1-sample corner or ridge, and on a 2 m grid (Alexandria) every corner of a house was
     "rough"; coarser grids keep the model-grid gate (which then passes nearly everything).
+    ``multi_return``: the split-pulse share on the working grid (pixel size ``native[1]``),
+    gated there and resized (bilinear) like the roughness.
     """
     gates = [
         vegetation_gate(layers, params) if rule or params.exg_in_fused else None,
@@ -148,6 +172,12 @@ def model_grid_gates(
             gates.append(g)
         else:
             gates.append(roughness_gate(ndsm, params, gsd_m))
+    if multi_return is not None and native is not None and (rule or params.multi_return_in_fused):
+        g = multi_return_gate(multi_return, params, native[1])
+        if g is not None and g.shape != layers["ndsm"].shape:
+            h, w = layers["ndsm"].shape
+            g = cv2.resize(g, (w, h), interpolation=cv2.INTER_LINEAR)
+        gates.append(g)
     gates = [g for g in gates if g is not None]
     if not gates:
         return None

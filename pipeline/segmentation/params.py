@@ -47,6 +47,19 @@ class SegmentParams(BaseModel):
         description="Apply the NDVI gate to the model too (always used by the rule): the RGB "
         "model calls real tree crowns buildings, and NIR separates them (docs/segmentation.md).",
     )
+    multi_return_max: float | None = Field(
+        0.3,
+        description="Lidar gate centre: share of a cell's pulses split into several returns "
+        "(window median), vegetation above it; roofs <= 0.1. Point-cloud surveys only; "
+        "None = no gate.",
+    )
+    multi_return_softness: float = Field(0.05, gt=0.0)
+    multi_return_window_m: float = Field(
+        2.5, gt=0.0, description="Side of the median window of the multi-return gate, metres."
+    )
+    multi_return_in_fused: bool = Field(
+        True, description="Apply the multi-return gate to the model too (always used by the rule)."
+    )
     roughness_max_m: float | None = Field(
         0.15, description="Roughness gate centre (windowed median), metres; None = no gate."
     )

@@ -203,6 +203,10 @@ def segment_window(
         layers, valid = window_layers(rasters, sorted(needed))
         shape = layers["ndsm"].shape
         m = to_model_grid(layers, gsd, card.gsd_m, valid=valid)
+        # the lidar gate's layer stays on the working grid (gated there, see fusion.py)
+        multi_return = None
+        if params.multi_return_max is not None and "multi_return" in rasters:
+            multi_return = window_layers(rasters, ["multi_return"])[0]["multi_return"]
         # full-resolution validity: nDSM, plus the imagery the model reads
         valid_w = valid["ndsm"]
         if not rule:
@@ -243,7 +247,12 @@ def segment_window(
     with _timed(profile, "fusion_cleanup"):
         if params.fusion != "model":
             gates = model_grid_gates(
-                m, params, rule=rule, gsd_m=card.gsd_m, native=(layers["ndsm"], gsd)
+                m,
+                params,
+                rule=rule,
+                gsd_m=card.gsd_m,
+                native=(layers["ndsm"], gsd),
+                multi_return=multi_return,
             )
             if gates is not None:
                 p = p * gates

@@ -13,7 +13,8 @@ Elevations are float32 metres with nodata :data:`~pipeline.constants.ELEVATION_N
 the orthophoto is RGBA uint8 (alpha 0 = no data), the near-infrared image NIR + alpha uint8;
 ``dtm_interpolated`` is uint8 (1 = no ground
 point in the cell, value interpolated; 255 = nodata); ``classes`` is the majority ASPRS class
-(uint8, 0 = no point).
+(uint8, 0 = no point); ``multi_return`` the share of the cell's first returns whose pulse was
+split (float32 0..1, nodata where no pulse: high in tree crowns, ~0 on roofs).
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ LAYERS: dict[str, tuple[str, int, str, float | None]] = {
     "ndsm": ("rasters/ndsm.tif", 1, "float32", ELEVATION_NODATA),
     "dtm_interpolated": ("rasters/dtm_interpolated.tif", 1, "uint8", 255),
     "classes": ("rasters/classes.tif", 1, "uint8", None),
+    "multi_return": ("rasters/multi_return.tif", 1, "float32", ELEVATION_NODATA),
 }
 
 
@@ -199,6 +201,11 @@ def ingest_chunk(
         _write_layer(outputs["dtm_interpolated"], flag, wg, transform, "dtm_interpolated")
     if "classes" in outputs:
         _write_layer(outputs["classes"], pc["classes"], wg, transform, "classes")
+    if "multi_return" in outputs:
+        share = pc["multi_return"]
+        counts["multi_return"] = int(np.count_nonzero(np.isfinite(share)))
+        share = np.where(np.isfinite(share), share, ELEVATION_NODATA)
+        _write_layer(outputs["multi_return"], share, wg, transform, "multi_return")
     return {"valid_px": counts}
 
 

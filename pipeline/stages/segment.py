@@ -130,6 +130,8 @@ def segment_tile(
         skip.add("dsm")
     if "nir" not in card.channel_names and lib.ndvi_max is None:
         skip.add("nir")
+    if lib.multi_return_max is None:
+        skip.add("multi_return")
     wanted = set(rasters) - skip
     lap("load_model")
     with rasterio.Env(**GDAL_ENV):
@@ -310,7 +312,9 @@ class SegmentStage:
         stage = ctx.workflow.stages.segment
         params = stage.model_dump(mode="json")
         rasters = {
-            r: str(ctx.path(r)) for r in ("ortho", "nir", "ndsm", "dsm") if r in ctx.artifacts
+            r: str(ctx.path(r))
+            for r in ("ortho", "nir", "ndsm", "dsm", "multi_return")
+            if r in ctx.artifacts
         }
         overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
         tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m, stage.min_tile_m)

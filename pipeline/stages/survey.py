@@ -52,7 +52,7 @@ class Survey:
         if pc is not None:
             if "dtm" not in self.rasters:
                 layers.append("dtm_interpolated")
-            layers.append("classes")
+            layers += ["classes", "multi_return"]
         return layers
 
     def input_files(self) -> list[tuple[str, Path]]:
