@@ -107,3 +107,20 @@ def test_float_nir_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     _with_nir(wf, nir="nir.tif")
     err = _bad(tmp_path, capsys, wf)
     assert "nir.tif" in err and "near-infrared data type float32; expected uint8 or uint16" in err
+
+
+def test_nir_without_red_for_the_ndvi_gate(tmp_path: Path, capsys: pytest.CaptureFixture[str]):
+    wf = make_survey(tmp_path)
+    _write_rgbn(tmp_path / "rgbn.tif", np.full((400, 480), 90, "uint8"))
+    doc = yaml.safe_load(wf.read_text())
+    del doc["inputs"]["orthophoto"]
+    doc["inputs"].update(nir="rgbn.tif", nir_band=4)
+    wf.write_text(yaml.safe_dump(doc, sort_keys=False))
+    err = _bad(tmp_path, capsys, wf)
+    assert "rgbn.tif" in err and "NDVI gate needs the red band of an orthophoto" in err
+    # without the gate the NIR band is just a layer (for a model card naming `nir`)
+    doc["stages"]["segment"] = {"ndvi_max": None}
+    wf.write_text(yaml.safe_dump(doc, sort_keys=False))
+    (tmp_path / "out" / "manifest.json").unlink()
+    res = run_workflow(wf, OPTS)
+    assert "nir" in res.manifest.artifacts and "ortho" not in res.manifest.artifacts
