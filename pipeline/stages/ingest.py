@@ -11,10 +11,10 @@
 
 Elevations are float32 metres with nodata :data:`~pipeline.constants.ELEVATION_NODATA`;
 the orthophoto is RGBA uint8 (alpha 0 = no data), the near-infrared image NIR + alpha uint8;
-``dtm_interpolated`` is uint8 (1 = no ground
-point in the cell, value interpolated; 255 = nodata); ``classes`` is the majority ASPRS class
-(uint8, 0 = no point); ``multi_return`` the share of the cell's first returns whose pulse was
-split (float32 0..1, nodata where no pulse: high in tree crowns, ~0 on roofs).
+``dtm_interpolated`` is uint8 (1 = no ground point in the cell, value interpolated; 255 =
+nodata); ``classes`` is the majority ASPRS class (uint8, 0 = no point); ``multi_return`` the
+share of the cell's first returns whose pulse was split (float32 0..1, nodata where no pulse:
+high in tree crowns, ~0 on roofs).
 """
 
 from __future__ import annotations
