@@ -205,6 +205,8 @@ def test_montpellier_workflow_meets_the_pixel_iou_target(montpellier: dict) -> N
 
     m = montpellier
     assert {"nir", "multi_return"} <= set(m["manifest"].artifacts)
+    segment = next(s for s in m["manifest"].stages if s.name == "segment")
+    assert segment.summary["layer_gates"] == "ndvi, split-pulse"  # the run summary says so
     assert (m["gdf"].source == "building-rgbn-unet8/1.1.0").all()  # imagery: RGB + nDSM
     rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
     assert rep.pixel.iou >= 0.85, rep.pixel  # issue target

@@ -392,7 +392,17 @@ class SegmentStage:
                 + tuple(ctx.out_dir / o for t in tiles for o in ovrs[t.id]),
             ),
         ]
+        # the gates whose layers this survey has (tells a user the NIR or lidar cue was used)
+        layer_gates = [
+            name
+            for name, layer, on in (
+                ("ndvi", "nir", stage.ndvi_max is not None),
+                ("split-pulse", "multi_return", stage.multi_return_max is not None),
+            )
+            if on and layer in rasters
+        ]
+        summary = dict(results[0].payload.get("summary", {}))
+        summary["layer_gates"] = ", ".join(layer_gates) or "none"
         return StageOutput(
-            artifacts={"buildings": OUTPUT, "building_probability": PROBABILITY},
-            summary=results[0].payload.get("summary", {}),
+            artifacts={"buildings": OUTPUT, "building_probability": PROBABILITY}, summary=summary
         )
