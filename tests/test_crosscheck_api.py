@@ -88,6 +88,37 @@ def test_outputs_and_report(tmp_path: Path) -> None:
     assert not list((tmp_path / "reports").glob(".*tmp*"))
 
 
+def test_multi_level_roof_agrees_with_either_level_around_its_height() -> None:
+    """A two-level roof whose LoD1.2 height (p70) falls between its levels (3.6 and 15.6 m,
+    p70 9.6 m: on the wall between them) agrees with a record of either level, not with a
+    record that matches no roof surface; a p70 on a level is compared as before."""
+    from pipeline.crosscheck.heights import closest_supported, level_range
+
+    parts = [{"height": 3.6, "level": 0}, {"height": 15.6, "level": 1}]
+    on_level = [{"height": 3.6, "level": 0}, {"height": 9.4, "level": 1}]
+    low, high = level_range(np.array([9.6, 9.6, 5.0]), [parts, json.dumps(on_level), None])
+    np.testing.assert_allclose(low, [3.6, 9.6, 5.0])
+    np.testing.assert_allclose(high, [15.6, 9.6, 5.0])
+    got = closest_supported(np.array([9.6] * 4), np.full(4, 3.6), np.full(4, 15.6),
+                            np.array([15.4, 3.9, 10.0, np.nan]))  # fmt: skip
+    np.testing.assert_allclose(got, [15.6, 3.6, 9.6, 9.6])
+
+    dets, recs = _frames(n=5)
+    dets["roof_parts"] = [None] * 5
+    dets.at[1, "roof_parts"] = json.dumps(parts)
+    dets.loc[1, "height"] = 9.6
+    dets.loc[3, "height"] = recs.loc[3, "record_height"] - 5.0  # a wrong record, flat roof
+    for record, mismatch in ((15.3, False), (3.9, False), (9.9, False), (22.0, True)):
+        recs.loc[1, "record_height"] = record
+        res = crosscheck(dets, recs)
+        b = res.buildings.set_index("id")
+        assert bool(b.loc["b1", "height_mismatch"]) is mismatch, record
+        assert bool(b.loc["b3", "height_mismatch"])  # single-level roofs: unchanged
+        r = res.records.set_index("record_id")
+        assert bool(r.loc["r1", "height_mismatch"]) is mismatch, record
+    assert b.loc["b1", "height_delta"] == pytest.approx(15.6 - 22.0)  # the closer level
+
+
 def test_no_drift_applied_offsets_everything() -> None:
     dets, recs = _frames(shift=(1.5, 0.0))
     res = crosscheck(dets, recs, params=CrosscheckParams(apply_drift=False))

@@ -14,7 +14,13 @@ from pyproj import CRS
 from pipeline.crosscheck.classify import Classification, classify
 from pipeline.crosscheck.coverage import coverage_from_raster, covered_ratio
 from pipeline.crosscheck.drift import estimate_drift
-from pipeline.crosscheck.heights import compare_heights, height_tolerance, weighted_mean_by
+from pipeline.crosscheck.heights import (
+    closest_supported,
+    compare_heights,
+    height_tolerance,
+    level_range,
+    weighted_mean_by,
+)
 from pipeline.crosscheck.matching import overlaps
 from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
 from pipeline.crosscheck.records import RecordSet
@@ -89,7 +95,8 @@ def _detection_arrays(detections: gpd.GeoDataFrame, warnings: list[str]) -> tupl
     else:
         warnings.append("detections have no 'height' column: heights not compared")
         height = np.full(len(detections), np.nan)
-    return crs, ids, geoms, height
+    parts = detections["roof_parts"] if "roof_parts" in detections.columns else ()
+    return crs, ids, geoms, height, level_range(height, list(parts))
 
 
 def _coverage_polygon(
@@ -146,7 +153,9 @@ def crosscheck(
     """
     params = params or CrosscheckParams()
     warnings: list[str] = []
-    crs, det_ids, det_geoms, det_height = _detection_arrays(detections, warnings)
+    crs, det_ids, det_geoms, det_height, (det_low, det_high) = _detection_arrays(
+        detections, warnings
+    )
     summary = records.summary if isinstance(records, RecordSet) else None
     rec_frame = records.frame if isinstance(records, RecordSet) else records
     if isinstance(records, RecordSet):
@@ -192,9 +201,20 @@ def crosscheck(
         np.maximum(params.height_tolerance_m, params.height_tolerance_ratio * det_rec_h),
         det_tol,
     )
-    det_delta, det_mismatch = compare_heights(det_height, det_rec_h, det_tol)
+    # one-to-one: a multi-level roof supports any height between the levels around its
+    # LoD1.2 height (level_range); the reading closest to the record is compared
+    det_measured = np.where(
+        merged, det_height, closest_supported(det_height, det_low, det_high, det_rec_h)
+    )
+    det_delta, det_mismatch = compare_heights(det_measured, det_rec_h, det_tol)
 
     measured = _take(det_height, rp, np.nan)
+    one_to_one = (rp >= 0) & ~np.isin(cls.rec_class, ("split", "merged"))
+    if one_to_one.any():
+        pick = rp[one_to_one]
+        measured[one_to_one] = closest_supported(
+            det_height[pick], det_low[pick], det_high[pick], rec_height[one_to_one]
+        )
     split = cls.rec_class == "split"
     if split.any():
         # a split record is compared with its detections' area-weighted height

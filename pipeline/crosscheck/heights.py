@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
+
 import numpy as np
 
 from pipeline.crosscheck.params import CrosscheckParams
@@ -47,3 +50,51 @@ def weighted_mean_by(
     den = np.bincount(group, weights=w, minlength=n_groups)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / den, np.nan)
+
+
+#: A height within this of a roof level lies on that level (roof-plane noise), metres.
+ON_LEVEL_M = 0.5
+
+
+def level_range(height: np.ndarray, roof_parts: Sequence[object]) -> tuple[np.ndarray, np.ndarray]:
+    """Per detection, the heights its survey supports: ``(low, high)``, metres above ground.
+
+    A multi-level roof (``roof_parts``: the heights stage's list of parts, or its JSON text,
+    each with a ``height``) whose LoD1.2 height (the 70th percentile of the roof) falls
+    between two of its levels, further than :data:`ON_LEVEL_M` from both, has no single
+    height: the percentile sits on the wall between the levels, and a few percent of area
+    more or less on either level moves it to one or the other. Either of those two levels
+    then agrees with the survey (:func:`closest_supported`). Everywhere else
+    ``low = high = height``.
+    """
+    h = np.asarray(height, float)
+    low, high = h.copy(), h.copy()
+    for i, parts in enumerate(roof_parts):  # only multi-level roofs carry parts
+        if isinstance(parts, str):  # JSON text, as stored in the GeoPackage
+            parts = json.loads(parts)
+        if not isinstance(parts, list) or not parts or not np.isfinite(h[i]):
+            continue
+        levels = np.sort([float(p["height"]) for p in parts])
+        below, above = levels[levels <= h[i]], levels[levels > h[i]]
+        if not len(below) or not len(above):
+            continue
+        lo, hi = below[-1], above[0]
+        if min(h[i] - lo, hi - h[i]) > ON_LEVEL_M:
+            low[i], high[i] = lo, hi
+    return low, high
+
+
+def closest_supported(
+    height: np.ndarray, low: np.ndarray, high: np.ndarray, record_height: np.ndarray
+) -> np.ndarray:
+    """Of the LoD1.2 ``height`` and the two levels around it (``low``, ``high``), the reading
+    closest to each record's height; ``height`` where the record has none. Only heights a
+    roof surface has count: a record between the two levels is compared with the nearer one.
+    """
+    rh = np.asarray(record_height, float)
+    readings = np.stack([np.asarray(height, float), low, high])
+    with np.errstate(invalid="ignore"):
+        dist = np.abs(readings - rh)
+    best = np.argmin(np.where(np.isfinite(dist), dist, np.inf), axis=0)
+    picked = np.take_along_axis(readings, best[None], axis=0)[0]
+    return np.where(np.isfinite(rh), picked, height)
