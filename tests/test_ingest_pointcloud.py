@@ -198,3 +198,38 @@ def test_delft_workflow_ndsm_under_bgt_footprints(shared_data: Path, tmp_path: P
     medians = np.array([np.median(val[lab == k]) for k in np.unique(lab)])
     assert len(medians) >= 0.9 * len(bgt)
     assert (medians > 2.0).mean() >= 0.95
+
+
+def test_split_pulse_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
+    """A smooth flat-topped crown whose pulses all split passes the nDSM rule's height and
+    roughness gates like a roof; the ingest's multi_return layer lets the segment stage drop
+    it (and only it): without the gate it comes out as a second building."""
+    import geopandas as gpd
+
+    root = tmp_path / "s"
+    root.mkdir()
+    pts = synthetic_points(
+        buildings=((12.0, 12.0, 24.0, 22.0, 6.0),),
+        canopies=((34.0, 30.0, 48.0, 42.0, 7.0),),
+        rgb=False,
+    )
+    write_las(root / "trees.laz", pts, crs="EPSG:2154")
+
+    def run(segment: dict, name: str) -> gpd.GeoDataFrame:
+        wf = {
+            "inputs": {"point_clouds": ["trees.laz"]},
+            "grid": {"resolution_m": 0.5},
+            "tiling": {"tile_size_m": 60.0, "overlap_m": 4.0},
+            "stages": {"segment": segment},
+            "output": name,
+        }
+        path = root / f"{name}.yaml"
+        path.write_text(yaml.safe_dump(wf))
+        res = run_workflow(path, RunOptions(workers=1, stages="ingest,tile,segment"))
+        return gpd.read_file(res.out_dir / res.manifest.artifacts["buildings"])
+
+    kept = run({}, "gated")
+    assert len(kept) == 1
+    c = kept.geometry.iloc[0].centroid
+    assert abs(c.x - 1018.0) < 1.0 and abs(c.y - 2017.0) < 1.0  # the building
+    assert len(run({"multi_return_max": None}, "ungated")) == 2

@@ -1,4 +1,5 @@
-"""Small synthetic LAS/LAZ scenes for tests and benchmarks (ground plane, box buildings)."""
+"""Small synthetic LAS/LAZ scenes for tests and benchmarks (ground plane, box buildings and
+flat-topped canopies whose pulses split)."""
 
 from __future__ import annotations
 
@@ -23,12 +24,16 @@ def synthetic_points(
         (12.0, 12.0, 20.0, 22.0, 6.0),
         (35.0, 30.0, 47.0, 38.0, 9.0),
     ),
+    canopies: tuple[tuple[float, float, float, float, float], ...] = (),
     rgb: bool = True,
     seed: int = 0,
 ) -> dict[str, np.ndarray]:
     """Points of a tilted ground with box buildings ``(x0, y0, x1, y1, height_m)`` (local m).
 
     Ground points are class 2, roof points class 6; colour encodes the class (16 bit).
+    ``canopies`` (same tuples) are tree crowns with a smooth, flat top: every pulse there
+    returns twice, first from the top (class 5) and then from the ground (class 2), as
+    lidar pulses do in leaf-off crowns.
     """
     rng = np.random.default_rng(seed)
     n = int(size_m * size_m * density_per_m2)
@@ -41,12 +46,28 @@ def synthetic_points(
         on &= y < origin[1] + by1
         z[on] = ground_z(np.full(on.sum(), origin[0] + bx0), np.full(on.sum(), origin[1] + by0)) + h
         cls[on] = 6
+    n_returns = np.ones(n, np.uint8)
+    return_no = np.ones(n, np.uint8)
+    extra = []
+    for cx0, cy0, cx1, cy1, h in canopies:
+        on = (x >= origin[0] + cx0) & (x < origin[0] + cx1) & (y >= origin[1] + cy0)
+        on &= y < origin[1] + cy1
+        extra.append((x[on], y[on], z[on].copy()))  # the second return, on the ground
+        z[on] = ground_z(x[on], y[on]) + h + rng.normal(0, 0.02, int(on.sum()))
+        cls[on] = 5
+        n_returns[on] = 2
+    if extra:
+        gx, gy, gz = (np.concatenate(a) for a in zip(*extra, strict=True))
+        x, y, z = np.concatenate([x, gx]), np.concatenate([y, gy]), np.concatenate([z, gz])
+        cls = np.concatenate([cls, np.full(len(gx), 2, np.uint8)])
+        n_returns = np.concatenate([n_returns, np.full(len(gx), 2, np.uint8)])
+        return_no = np.concatenate([return_no, np.full(len(gx), 2, np.uint8)])
+        n = len(x)
     red = np.where(cls == 6, 200 * 256, 60 * 256).astype(np.uint16)
     green = np.where(cls == 6, 40 * 256, 160 * 256).astype(np.uint16)
     blue = np.full(n, 30 * 256, np.uint16)
-    ones = np.ones(n, np.uint8)
     out = {"x": x, "y": y, "z": z, "classification": cls}
-    out.update(return_number=ones, number_of_returns=ones)
+    out.update(return_number=return_no, number_of_returns=n_returns)
     if rgb:
         out.update(red=red, green=green, blue=blue)
     return out
