@@ -201,8 +201,8 @@ def crosscheck(
         np.maximum(params.height_tolerance_m, params.height_tolerance_ratio * det_rec_h),
         det_tol,
     )
-    # one-to-one: a multi-level roof supports any height between the levels around its
-    # LoD1.2 height (level_range); the reading closest to the record is compared
+    # one-to-one: a multi-level roof whose LoD1.2 height lies between two levels supports
+    # either level (level_range); the reading closest to the record is compared
     det_measured = np.where(
         merged, det_height, closest_supported(det_height, det_low, det_high, det_rec_h)
     )

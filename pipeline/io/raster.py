@@ -241,7 +241,7 @@ def _inspect_imagery(src: rasterio.DatasetReader, path: Path, common: dict) -> R
     if dtype not in ("uint8", "uint16"):
         raise InputDataError(f"orthophoto data type {dtype}; expected uint8 or uint16", path=path)
     interp = list(src.colorinterp)
-    alpha = next((i + 1 for i, c in enumerate(interp) if c == ColorInterp.alpha), None)
+    alpha = _alpha_band(src)
     colour = [i + 1 for i in range(src.count) if i + 1 != alpha]
     if len(colour) >= 3:
         rgb: tuple[int, ...] = tuple(colour[:3])
@@ -269,14 +269,18 @@ def _inspect_nir(src: rasterio.DatasetReader, path: Path, common: dict, band: in
             path=path,
             field="nir_band",
         )
-    interp = list(src.colorinterp)
-    alpha = next((i + 1 for i, c in enumerate(interp) if c == ColorInterp.alpha), None)
+    alpha = _alpha_band(src)
     if band == alpha:
         raise InputDataError(
             f"inputs.nir_band {band} is the alpha band", path=path, field="nir_band"
         )
     rescale = _imagery_rescale(src, path, (band,), "near-infrared image")
     return RasterInfo(**common, rgb_bands=(band,), alpha_band=alpha, rescale=rescale)
+
+
+def _alpha_band(src: rasterio.DatasetReader) -> int | None:
+    """1-based index of the alpha band, or None."""
+    return next((i + 1 for i, c in enumerate(src.colorinterp) if c == ColorInterp.alpha), None)
 
 
 def _imagery_rescale(

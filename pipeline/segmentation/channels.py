@@ -74,10 +74,7 @@ def layers_from_rasters(rasters: Mapping[str, np.ndarray]) -> dict[str, np.ndarr
             layers[name] = band
     for name in SPECTRAL:
         if name in rasters and name not in layers:
-            band, ok = _band_and_alpha(rasters[name], name)
-            layers[name] = _as_float(band, None)
-            if ok is not None:
-                layers[name][~ok] = np.nan
+            layers[name] = _spectral_float(*_band_and_alpha(rasters[name], name))
     for name in ("ndsm", "dsm"):
         if name in rasters:
             layers[name] = _as_float(rasters[name])
@@ -94,6 +91,14 @@ def _band_and_alpha(a: np.ndarray, name: str) -> tuple[np.ndarray, np.ndarray | 
     raise UserInputError(
         f"{name} must be (H, W) or (2, H, W) band + alpha, got shape {a.shape}", field=name
     )
+
+
+def _spectral_float(band: np.ndarray, ok: np.ndarray | None) -> np.ndarray:
+    """A spectral band as float32 with NaN where ``ok`` (alpha > 0) is False."""
+    out = _as_float(band, None)
+    if ok is not None:
+        out[~ok] = np.nan
+    return out
 
 
 def _nan_fill(a: np.ndarray, value: float = 0.0) -> np.ndarray:
@@ -225,9 +230,7 @@ def window_layers(
             if band.dtype == np.uint8:  # a view, like the ortho bands
                 layers[name], valid[name] = band, None if ok is None or ok.all() else ok
             else:
-                layers[name] = _as_float(band, None)
-                if ok is not None:
-                    layers[name][~ok] = np.nan
+                layers[name] = _spectral_float(band, ok)
                 valid[name] = np.isfinite(layers[name])
     for name in ("ndsm", "dsm", "multi_return"):
         if name in rasters and (want is None or name in want):

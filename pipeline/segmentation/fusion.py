@@ -92,6 +92,7 @@ def multi_return_gate(share: np.ndarray, params: SegmentParams, gsd_m: float) ->
     if params.multi_return_max is None:
         return None
     k = _window_px(params.multi_return_window_m, gsd_m)
+    # uint8 steps of 1/250 at any window size (the measured gate; see docs/multireturn.md)
     q = np.rint(np.clip(_nan_fill(share), 0.0, 1.0) * 250.0).astype(np.uint8)
     split = cv2.medianBlur(q, k).astype(np.float32) / np.float32(250.0)
     centre, s = np.float32(params.multi_return_max), np.float32(params.multi_return_softness)
@@ -144,7 +145,7 @@ def model_grid_gates(
     native: tuple[np.ndarray, float] | None = None,
     multi_return: np.ndarray | None = None,
 ) -> np.ndarray | None:
-    """Product of the gates on the model grid (vegetation, NDVI, roughness), or None.
+    """Product of the gates on the model grid (vegetation, NDVI, roughness, split pulses), or None.
 
     ``native``: optional (nDSM, pixel size m) of the working grid. When it is coarser than the
     model grid, the roughness gate is computed there and resized (bilinear) to the model grid:

@@ -243,6 +243,16 @@ def prepare_survey(
                 inspect_raster(path, role, vertical_unit=inputs.vertical_unit, band=inputs.nir_band)
             )
     pc, pc_params = _scan_point_clouds(workflow)
+    roles = {i.role for i in infos}
+    has_red = "orthophoto" in roles or (pc is not None and pc.has_rgb)
+    if "nir" in roles and not has_red and workflow.stages.segment.ndvi_max is not None:
+        raise InputDataError(
+            "the NDVI gate needs the red band of an orthophoto (or of a coloured point "
+            "cloud) beside the near-infrared image; give inputs.orthophoto, or set "
+            "stages.segment.ndvi_max: null to use the NIR band as a model channel only",
+            path=inputs.nir,
+            field="inputs.nir",
+        )
     others = {}
     if inputs.records is not None:
         if not inputs.records.exists():
@@ -281,16 +291,6 @@ def prepare_survey(
                 "resolution_m": res,
                 "dsm_sample_radius_m": None if radius is None else min(radius, res / 2),
             }
-        )
-    roles = {i.role for i in infos}
-    has_red = "orthophoto" in roles or (pc is not None and pc.has_rgb)
-    if "nir" in roles and not has_red and workflow.stages.segment.ndvi_max is not None:
-        raise InputDataError(
-            "the NDVI gate needs the red band of an orthophoto (or of a coloured point "
-            "cloud) beside the near-infrared image; give inputs.orthophoto, or set "
-            "stages.segment.ndvi_max: null to use the NIR band as a model channel only",
-            path=inputs.nir,
-            field="inputs.nir",
         )
     survey = Survey(
         rasters={i.role: i for i in infos},
