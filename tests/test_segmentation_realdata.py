@@ -215,7 +215,7 @@ def test_montpellier_workflow_meets_the_pixel_iou_target(montpellier: dict) -> N
 
 def test_montpellier_each_vegetation_gate_removes_tree_crowns(montpellier: dict) -> None:
     """Fused RGB + nDSM pixel IoU by the vegetation cues present, measured: roughness gate only
-    0.670 (0.475 without it), + split-pulse share 0.850, + NDVI only 0.912."""
+    0.670 (0.475 without it), + split-pulse share 0.839, + NDVI only 0.912."""
     m = montpellier
     _, rough_only = _montpellier_eval(m, ("nir", "multi_return"))
     _, with_returns = _montpellier_eval(m, ("nir",))
