@@ -163,7 +163,8 @@ def real(a: argparse.Namespace) -> list[dict]:
 
 
 def ndvi(a: argparse.Namespace) -> list[dict]:
-    """Montpellier, default fused path: pixel IoU against class 6 by the NDVI gate's centre.
+    """Montpellier, default fused path: pixel IoU against class 6 by the NDVI gate's centre,
+    without and with the lidar split-pulse gate.
 
     Reads the run of ``workflows/montpellier.yaml`` (``--mtp``; its ``rasters/nir.tif`` is the
     colour-infrared image given as ``inputs.nir``) and segments it with ``ndvi_max`` None (no
@@ -189,13 +190,19 @@ def ndvi(a: argparse.Namespace) -> list[dict]:
         for c, q in ((6, (50, 90, 99)), (5, (1, 10, 50)))
     }
     card, session = load_model(a.model)
-    for x in (None, -0.05, 0.0, 0.05, 0.1, 0.2, 0.3):
-        gdf, _ = segment_arrays(
-            r, t, crs, card=card, session=session, params=SegmentParams(ndvi_max=x)
-        )
-        rep = evaluate(gdf, tg, truth_mask=(tmask, tt), valid=valid)
-        row[f"pixel_iou_ndvi_max_{x}"] = round(rep.pixel.iou, 3)
-        row[f"large_found_ndvi_max_{x}"] = f"{rep.large.detected}/{rep.large.n}"
+    # without the lidar split-pulse gate, then with it (the default, when the run has the layer)
+    for split_pulse in (False, True):
+        tag = "split_pulse_" if split_pulse else ""
+        for x in (None, -0.05, 0.0, 0.05, 0.1, 0.2, 0.3):
+            p = (
+                SegmentParams(ndvi_max=x)
+                if split_pulse
+                else SegmentParams(ndvi_max=x, multi_return_max=None)
+            )
+            gdf, _ = segment_arrays(r, t, crs, card=card, session=session, params=p)
+            rep = evaluate(gdf, tg, truth_mask=(tmask, tt), valid=valid)
+            row[f"{tag}pixel_iou_ndvi_max_{x}"] = round(rep.pixel.iou, 3)
+            row[f"{tag}large_found_ndvi_max_{x}"] = f"{rep.large.detected}/{rep.large.n}"
     print(json.dumps(row), flush=True)
     return [row]
 
