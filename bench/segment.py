@@ -1,6 +1,6 @@
 """Segment-stage throughput at 0.1 m GSD: input Mpx/s, peak RSS, where the time goes.
 
-    python bench/segment.py [--seed 1] [--extent-m 400] [--tile-size-m 200] [--overlap-m 32]
+    python bench/segment.py [--seed 1] [--extent-m 400] [--tile-size-m 200] [--overlap-m 16]
                             [--workers 2] [--repeat 3] [--variants fp32,int8,rule,legacy,stage-io]
                             [--inputs cog|sample] [--compression deflate|zstd|lzw]
 
@@ -50,6 +50,7 @@ from affine import Affine
 from pipeline.grid import WorkingGrid, make_tiles
 from pipeline.sample import generate_sample
 from pipeline.segmentation import SegmentParams, footprints_from_mask, load_model, segment_window
+from pipeline.segmentation.tiles import RECOMMENDED_OVERLAP_M
 from pipeline.segmentation.train.data import read_survey
 
 VARIANTS = {
@@ -170,9 +171,12 @@ def _stage_merge(n_tiles: int) -> dict[str, float]:
     from pipeline.stages.segment import probability_cog, pyramid_windows, segment_merge
 
     out, tiles, levels = _SURVEY["stage_dir"], _SURVEY["tiles"], _SURVEY["stage_levels"]
+    grid = _SURVEY["grid"]
     t0 = time.perf_counter()
     segment_merge(
         tiles=[str(out / f"{i}.geojson") for i in range(n_tiles)],
+        cores=[t.core_bounds(grid) for t in tiles[:n_tiles]],
+        windows=[t.padded_bounds(grid) for t in tiles[:n_tiles]],
         crs_wkt=_SURVEY["crs"],
         out_path=str(out / "buildings.gpkg"),
     )
@@ -318,7 +322,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--extent-m", type=float, default=400.0)
     ap.add_argument("--tile-size-m", type=float, default=200.0)
-    ap.add_argument("--overlap-m", type=float, default=32.0)
+    ap.add_argument(
+        "--overlap-m",
+        type=float,
+        default=RECOMMENDED_OVERLAP_M,
+        help="tile margin (default: the stage's, stages.segment.overlap_m)",
+    )
     ap.add_argument("--workers", type=int, default=2, help="tile processes (stage: one per core)")
     ap.add_argument("--cores", type=int, default=len(os.sched_getaffinity(0)))
     ap.add_argument("--variants", default="fp32,int8,rule,legacy,stage-io")

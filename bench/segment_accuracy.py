@@ -81,7 +81,7 @@ def synthetic(a: argparse.Namespace) -> list[dict]:
 
 def _read_out(out: Path) -> tuple[dict, object, str]:
     r = {}
-    for name in ("ortho", "nir", "ndsm", "dsm", "multi_return"):
+    for name in ("ortho", "nir", "ndsm", "dsm", "multi_return", "plane_residual"):
         p = out / "rasters" / f"{name}.tif"
         if p.exists():
             with rasterio.open(p) as src:  # imagery with its alpha band, as the stage reads it
@@ -142,6 +142,8 @@ def real(a: argparse.Namespace) -> list[dict]:
         modes = ["fused", "model", "rule"] if "ortho" in r else ["rule"]
         runs = [(m, "ndsm-rule" if m == "rule" else a.model, {}) for m in modes]
         runs += [("rule", "ndsm-rule", {"split_step_rule_m": 0.5})]  # building parts
+        if "plane_residual" in r:  # what the planar-roof test changes, same rasters
+            runs += [("rule", "ndsm-rule", {"planar_seed_max_m": None})]
         runs += [("fused", m, {}) for m in a.lidar_models.split(",") if m]
         for mode, model, extra in runs:
             card, session = load_model(model)

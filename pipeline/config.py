@@ -181,7 +181,10 @@ class SegmentStageParams(SegmentParams):
         "imagery fall back to `fallback_model`.",
     )
     overlap_m: float = Field(
-        32.0, ge=0, description="Tile margin, metres: the largest building's reach plus context."
+        16.0,
+        ge=0,
+        description="Tile margin, metres: model context around each core (buildings longer "
+        "than it are stitched across the seams).",
     )
     min_tile_m: float = Field(
         200.0,

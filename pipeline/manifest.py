@@ -24,6 +24,7 @@ ArtifactRole = Literal[
     "dtm_interpolated",
     "classes",
     "multi_return",
+    "plane_residual",
     "tiles",
     "buildings",
     "building_probability",

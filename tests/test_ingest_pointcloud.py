@@ -18,10 +18,14 @@ from pipeline.runner import RunOptions, run_workflow
 WORKFLOWS = Path(__file__).resolve().parents[1] / "workflows"
 
 
+CANOPY = (40.0, 44.0, 46.0, 50.0, 6.0)  # east tile, local metres: x 1100-1106, y 2044-2050
+
+
 def _lidar_survey(
     root: Path, *, crs: str | None = "EPSG:2154", chunk_px: int = 64, **extra: object
 ) -> Path:
-    """Two LAZ tiles side by side (60 m each) with box buildings, one crossing the seam."""
+    """Two LAZ tiles side by side (60 m each) with box buildings, one crossing the seam, and a
+    small leaf-off tree in the east tile (pulses that return twice: a lidar survey)."""
     root.mkdir(parents=True, exist_ok=True)
     for i, x0 in enumerate((1000.0, 1060.0)):
         pts = synthetic_points(
@@ -30,6 +34,7 @@ def _lidar_survey(
             buildings=((50.0, 20.0, 60.0, 32.0, 7.0),)
             if i == 0
             else ((0.0, 20.0, 8.0, 32.0, 7.0),),
+            canopies=() if i == 0 else (CANOPY,),
         )
         write_las(root / f"tile_{i}.laz", pts, crs=crs)
     wf = {
@@ -55,7 +60,8 @@ def test_point_cloud_survey_gives_every_layer(tmp_path: Path) -> None:
     res = run_workflow(wf, RunOptions(workers=2, stages="ingest"))
     m = res.manifest
     assert set(m.artifacts) >= {
-        "ortho", "dsm", "dtm", "ndsm", "dtm_interpolated", "classes", "multi_return"
+        "ortho", "dsm", "dtm", "ndsm", "dtm_interpolated", "classes", "multi_return",
+        "plane_residual",
     }  # fmt: skip
     assert m.working_crs == "EPSG:2154"
     assert {i.role for i in m.inputs} == {"point_cloud"}
@@ -75,9 +81,27 @@ def test_point_cloud_survey_gives_every_layer(tmp_path: Path) -> None:
         assert roof.count() == roof.size and abs(float(np.ma.median(roof)) - 7.0) < 0.2
         assert (classes.read(1, window=w) == 6).mean() > 0.95
     with rasterio.open(res.out_dir / m.artifacts["multi_return"]) as split:
-        # single-return pulses only (the synthetic cloud): share 0 wherever a pulse landed
+        # single-return pulses but in the tree: share 0 wherever else a pulse landed, 1 there
         share = split.read(1, masked=True)
-        assert share.count() > 0.9 * share.size and float(share.max()) == 0.0
+        tree = from_bounds(1100.5, 2044.5, 1105.5, 2049.5, split.transform)
+        assert share.count() > 0.9 * share.size
+        assert float(split.read(1, window=tree, masked=True).min()) == 1.0
+        share[from_bounds(1099.5, 2043.5, 1106.5, 2050.5, split.transform).toslices()] = 0
+        assert float(share.max()) == 0.0
+    assert m.artifacts["plane_residual"] == "rasters/plane_residual.tif"
+    with rasterio.open(res.out_dir / m.artifacts["plane_residual"]) as plane:
+        assert plane.dtypes == ("float32",) and plane.nodata == -9999.0
+        resid = plane.read(1, masked=True)
+        assert resid.count() > 0.9 * resid.size
+        # flat roofs and ground with 2 cm noise: ~2 cm; a few cells straddle a roof edge
+        assert float(np.ma.median(resid)) < 0.03 and float(np.ma.min(resid)) >= 0.0
+        # The roof across the seam is two flat halves 0.2 m apart at x = 1060 (each tile's
+        # roof sits on the ground at its own corner): ~0 inside a half, a step at 1060.
+        w = from_bounds(1051, 2021, 1058.5, 2031, plane.transform)
+        west = plane.read(1, window=w, masked=True)
+        step = plane.read(1, window=from_bounds(1059.5, 2021, 1060.5, 2031, plane.transform))
+        assert west.count() == west.size and float(west.max()) < 0.01
+        assert float(step.min()) > 0.03
 
 
 def test_result_does_not_depend_on_the_chunking(tmp_path: Path) -> None:
@@ -87,7 +111,7 @@ def test_result_does_not_depend_on_the_chunking(tmp_path: Path) -> None:
     b = run_workflow(
         _lidar_survey(tmp_path / "b", chunk_px=1024), RunOptions(workers=2, stages="ingest")
     )
-    for layer in ("dsm", "classes", "ortho", "multi_return"):
+    for layer in ("dsm", "classes", "ortho", "multi_return", "plane_residual"):
         with (
             rasterio.open(a.out_dir / a.manifest.artifacts[layer]) as ra,
             rasterio.open(b.out_dir / b.manifest.artifacts[layer]) as rb,
@@ -233,3 +257,42 @@ def test_split_pulse_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
     c = kept.geometry.iloc[0].centroid
     assert abs(c.x - 1018.0) < 1.0 and abs(c.y - 2017.0) < 1.0  # the building
     assert len(run({"multi_return_max": None}, "ungated")) == 2
+
+
+def test_planar_roof_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
+    """A dense crown (every pulse returns once, from a rough top) passes the split-pulse gate;
+    the ingest's plane_residual layer lets the segment stage drop it (and only it): without
+    the planar-roof test it comes out as a second building. A photogrammetric cloud (no pulse
+    returned twice) gets no plane_residual layer, so the test cannot remove its roofs."""
+    import geopandas as gpd
+
+    root = tmp_path / "s"
+    root.mkdir()
+    scene = {"buildings": ((12.0, 12.0, 24.0, 22.0, 6.0),), "rgb": False}
+    crown = {"dense_crowns": ((34.0, 30.0, 46.0, 42.0, 7.0),)}
+    lidar = {"canopies": ((4.0, 44.0, 10.0, 50.0, 6.0),)}  # some pulses split: lidar
+    write_las(root / "lidar.laz", synthetic_points(**scene, **crown, **lidar), crs="EPSG:2154")
+    write_las(root / "photo.laz", synthetic_points(**scene), crs="EPSG:2154")
+
+    def run(cloud: str, segment: dict, name: str) -> tuple[gpd.GeoDataFrame, dict[str, str]]:
+        wf = {
+            "inputs": {"point_clouds": [cloud]},
+            "grid": {"resolution_m": 0.5},
+            "tiling": {"tile_size_m": 60.0, "overlap_m": 4.0},
+            "stages": {"segment": segment},
+            "output": name,
+        }
+        path = root / f"{name}.yaml"
+        path.write_text(yaml.safe_dump(wf))
+        res = run_workflow(path, RunOptions(workers=1, stages="ingest,tile,segment"))
+        gdf = gpd.read_file(res.out_dir / res.manifest.artifacts["buildings"])
+        return gdf, res.manifest.artifacts
+
+    kept, artifacts = run("lidar.laz", {}, "gated")
+    assert "plane_residual" in artifacts
+    assert len(kept) == 1
+    c = kept.geometry.iloc[0].centroid
+    assert abs(c.x - 1018.0) < 1.0 and abs(c.y - 2017.0) < 1.0  # the building
+    assert len(run("lidar.laz", {"planar_seed_max_m": None}, "ungated")[0]) == 2
+    photo, artifacts = run("photo.laz", {}, "photo")
+    assert "plane_residual" not in artifacts and len(photo) == 1

@@ -6,6 +6,7 @@ import numpy as np
 
 from pipeline.segmentation.cleanup import (
     chroma_edges,
+    drop_nonplanar,
     label_instances,
     merge_building_parts,
     merge_same_material,
@@ -158,3 +159,26 @@ def test_a_gable_never_remerges_with_a_flat_block_of_its_colour() -> None:
     m2 = flat["ndsm"] > 2.0
     lab2 = label_instances(m2, GSD, interior=m2, ndsm=flat["ndsm"], step_m=0.5)
     assert _n(merge_building_parts(lab2, flat, SegmentParams(), gsd_m=GSD)) == 1
+
+
+def test_planar_roof_test_drops_a_crown_and_keeps_roofs() -> None:
+    # three instances: a flat roof, a 40-degree pitched roof (its ridge and edges rough) and a
+    # crown whose first returns scatter by 0.3-0.8 m everywhere
+    rng = np.random.default_rng(0)
+    labels = np.zeros((40, 120), np.int32)
+    labels[5:35, 5:35], labels[5:35, 45:75], labels[5:35, 85:115] = 1, 2, 3
+    residual = np.full(labels.shape, np.nan, np.float32)
+    residual[labels == 1] = rng.uniform(0.01, 0.04, (labels == 1).sum())
+    pitched = rng.uniform(0.01, 0.04, (30, 30)).astype(np.float32)
+    pitched[:, 14:16] = 0.4  # the ridge
+    pitched[:3], pitched[-3:], pitched[:, :3], pitched[:, -3:] = 1.0, 1.0, 1.0, 1.0  # edges
+    residual[5:35, 45:75] = pitched
+    residual[labels == 3] = rng.uniform(0.3, 0.8, (labels == 3).sum())
+    out = drop_nonplanar(labels, residual, 0.05, 0.02)
+    assert sorted(np.unique(out)) == [0, 1, 2]
+    assert (out[labels == 2] == 2).all()  # kept whole, edges included
+    # a few planar cells in the crown (a branch-free gap) are not enough: 1 % < 2 %
+    residual[8, 90:99] = 0.02
+    assert 3 not in drop_nonplanar(labels, residual, 0.05, 0.02)
+    # without residuals (no lidar there) nothing is judged
+    assert (drop_nonplanar(labels, np.full(labels.shape, np.nan), 0.05, 0.02) == labels).all()

@@ -61,7 +61,12 @@ def delft(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
     )
     ndsm = (r.dsm - r.dtm).astype(np.float32)
     crs = grid.crs if isinstance(grid.crs, str) else str(grid.crs)
-    rasters = {"ndsm": ndsm, "dsm": r.dsm.astype(np.float32), "multi_return": r.multi_return_share}
+    rasters = {
+        "ndsm": ndsm,
+        "dsm": r.dsm.astype(np.float32),
+        "multi_return": r.multi_return_share,
+        "plane_residual": r.plane_residual,
+    }
     card, gdf, prob = _segment(rasters, grid.transform, crs)
     truth, mask, tt = _class6_truth(r.classes, grid.transform, crs, tmp_path_factory.mktemp("d"))
     return {
@@ -97,7 +102,7 @@ def test_delft_ids_are_stable_on_rerun(delft: dict) -> None:
 
 
 @pytest.mark.xfail(
-    strict=True, reason="issue target object F1 >= 0.90 vs class 6 not met (0.61; 0.81 >= 15 m2)"
+    strict=True, reason="issue target object F1 >= 0.90 vs class 6 not met (0.62; 0.82 >= 15 m2)"
 )
 def test_delft_object_f1_target_class6(delft: dict) -> None:
     from pipeline.evaluation import evaluate
@@ -163,7 +168,7 @@ def montpellier(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     out = tmp_path_factory.mktemp("montpellier")
     res = run_workflow(workflow, RunOptions(out=out, workers=1, stages="ingest,tile,segment"))
     rasters = {}
-    for role in ("ortho", "nir", "ndsm", "dsm", "multi_return"):
+    for role in ("ortho", "nir", "ndsm", "dsm", "multi_return", "plane_residual"):
         with rasterio.open(out / res.manifest.artifacts[role]) as src:
             rasters[role] = src.read() if role in ("ortho", "nir") else src.read(1)
             transform, crs = src.transform, src.crs.to_wkt()
@@ -199,14 +204,16 @@ def _montpellier_eval(m: dict, drop: tuple[str, ...], model: str | None = None):
 
 def test_montpellier_workflow_meets_the_pixel_iou_target(montpellier: dict) -> None:
     """The issue target (pixel IoU >= 0.85, RGB + nDSM path) through the real workflow. The
-    NDVI gate (near infrared of the same flight) and the lidar's split-pulse gate remove the
-    tree crowns that the RGB model and the roughness gate keep: measured 0.896."""
+    NDVI gate (near infrared of the same flight), the lidar's split-pulse gate and the
+    planar-roof test remove the tree crowns that the RGB model and the roughness gate keep:
+    measured 0.896."""
     from pipeline.evaluation import evaluate
 
     m = montpellier
-    assert {"nir", "multi_return"} <= set(m["manifest"].artifacts)
+    assert {"nir", "multi_return", "plane_residual"} <= set(m["manifest"].artifacts)
     segment = next(s for s in m["manifest"].stages if s.name == "segment")
-    assert segment.summary["layer_gates"] == "ndvi, split-pulse"  # the run summary says so
+    # the run summary says which cues the survey's layers switched on
+    assert segment.summary["layer_gates"] == "ndvi, split-pulse, planar-roof"
     assert (m["gdf"].source == "building-rgbn-unet8/1.1.0").all()  # imagery: RGB + nDSM
     rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
     assert rep.pixel.iou >= 0.85, rep.pixel  # issue target
@@ -215,30 +222,39 @@ def test_montpellier_workflow_meets_the_pixel_iou_target(montpellier: dict) -> N
 
 def test_montpellier_each_vegetation_gate_removes_tree_crowns(montpellier: dict) -> None:
     """Fused RGB + nDSM pixel IoU by the vegetation cues present, measured: roughness gate only
-    0.670 (0.475 without it), + split-pulse share 0.839, + NDVI only 0.912."""
+    0.670 (0.475 without it), + split-pulse share 0.839, + planar-roof test 0.873, + NDVI only
+    0.912."""
     m = montpellier
-    _, rough_only = _montpellier_eval(m, ("nir", "multi_return"))
-    _, with_returns = _montpellier_eval(m, ("nir",))
-    _, with_ndvi = _montpellier_eval(m, ("multi_return",))
+    _, rough_only = _montpellier_eval(m, ("nir", "multi_return", "plane_residual"))
+    _, with_returns = _montpellier_eval(m, ("nir", "plane_residual"))
+    _, with_planar = _montpellier_eval(m, ("nir",))
+    _, with_ndvi = _montpellier_eval(m, ("multi_return", "plane_residual"))
     assert rough_only.pixel.iou >= 0.62 and rough_only.pixel.recall >= 0.95, rough_only.pixel
     assert with_returns.pixel.iou >= 0.82, with_returns.pixel
+    assert with_planar.pixel.iou >= 0.86, with_planar.pixel  # without NIR, above the target
     assert with_ndvi.pixel.iou >= 0.88, with_ndvi.pixel
-    for rep in (rough_only, with_returns, with_ndvi):
+    for rep in (rough_only, with_returns, with_planar, with_ndvi):
         assert rep.large.detected == rep.large.n >= 1, rep.large
 
 
 def test_montpellier_ndsm_path_split_pulse_gate_removes_tree_crowns(montpellier: dict) -> None:
     """The nDSM rule (no imagery): the split-pulse gate takes pixel IoU 0.606 -> 0.808 and the
-    tree-crown false positives 9 -> 2 (measured); every building > 50 m2 is still found."""
+    tree-crown false positives 9 -> 2, the planar-roof test then 0.875 and 0 (measured); every
+    building > 50 m2 is still found."""
     m = montpellier
-    _, without = _montpellier_eval(m, ("ortho", "nir", "multi_return"), "ndsm-rule")
-    _, with_returns = _montpellier_eval(m, ("ortho", "nir"), "ndsm-rule")
+    lidar_only = ("ortho", "nir")
+    _, without = _montpellier_eval(m, (*lidar_only, "multi_return", "plane_residual"), "ndsm-rule")
+    _, with_returns = _montpellier_eval(m, (*lidar_only, "plane_residual"), "ndsm-rule")
+    _, with_planar = _montpellier_eval(m, lidar_only, "ndsm-rule")
     assert with_returns.pixel.iou >= 0.78 and without.pixel.iou < 0.65, (with_returns, without)
     assert with_returns.objects.n_predicted < without.objects.n_predicted
-    assert with_returns.large.detected == with_returns.large.n >= 1, with_returns.large
+    assert with_planar.pixel.iou >= 0.85, with_planar.pixel
+    assert with_planar.objects.precision == 1.0, with_planar.objects  # no crown left
+    for rep in (with_returns, with_planar):
+        assert rep.large.detected == rep.large.n >= 1, rep.large
 
 
-@pytest.mark.xfail(strict=True, reason="issue target object F1 >= 0.90 not met (0.29, rule)")
+@pytest.mark.xfail(strict=True, reason="issue target object F1 >= 0.90 not met (0.40, rule)")
 def test_montpellier_ndsm_path_object_f1_target(montpellier: dict) -> None:
     _, rep = _montpellier_eval(montpellier, ("ortho", "nir"), "ndsm-rule")
     assert rep.objects.f1 >= 0.90

@@ -53,55 +53,120 @@ def test_point_on_surface_jumps_between_arms_but_the_centroid_does_not() -> None
     assert shift < 0.3  # the centroid moves with the outline, continuously
 
 
-def test_owned_by_one_tile_and_candidate_in_the_other_comes_out_once() -> None:
-    a = _frame([box(95, 10, 103, 30)], CORE_A)  # centroid x = 99: A owns it
-    b = _frame([box(95.2, 10, 103, 30)], CORE_B)  # B's outline: centroid 99.1, a candidate
-    assert a["owned"].tolist() == [True] and b["owned"].tolist() == [False]
-    out = resolve_seams([a, b])
-    assert len(out) == 1 and out["id"].iloc[0] == a["id"].iloc[0]
-    assert "owned" not in out.columns
+# windows of the two tiles: each core plus a 20 m margin
+WIN_A = (-20.0, -20.0, 120.0, 120.0)
+WIN_B = (80.0, -20.0, 220.0, 120.0)
+CORES, WINDOWS = [CORE_A, CORE_B], [WIN_A, WIN_B]
 
 
-def test_owned_by_nobody_keeps_one_candidate() -> None:
-    # A's outline puts the centroid just east of the seam, B's just west: neither owns it
-    a = _frame([box(90, 10, 110.4, 30)], CORE_A)  # centroid 100.2
-    b = _frame([box(89.8, 10, 110, 30)], CORE_B)  # centroid 99.9
-    assert not a["owned"].any() and not b["owned"].any()
-    out = resolve_seams([a, b])
-    assert len(out) == 1  # the tile holding most of its area (A's outline is the larger)
-    assert out["id"].iloc[0] == a["id"].iloc[0]
+def _stitch(frames: list[gpd.GeoDataFrame], **kw: float) -> gpd.GeoDataFrame:
+    return resolve_seams(frames, CORES, WINDOWS, **kw)
 
 
-def test_owned_by_both_keeps_the_smaller_id_whatever_the_tile_order() -> None:
-    a = _frame([box(89.8, 10, 110, 30)], CORE_A)  # centroid 99.9
-    b = _frame([box(90, 10, 110.4, 30)], CORE_B)  # centroid 100.2
-    assert a["owned"].all() and b["owned"].all()
-    first = resolve_seams([a, b])
-    second = resolve_seams([b, a])
-    assert len(first) == len(second) == 1
-    assert first["id"].iloc[0] == second["id"].iloc[0] == min(a["id"].iloc[0], b["id"].iloc[0])
+def _no_overlaps(out: gpd.GeoDataFrame) -> bool:
+    g = out.geometry.to_numpy()
+    i, j = shapely.STRtree(g).query(g, predicate="intersects")
+    m = i < j
+    return bool((shapely.area(shapely.intersection(g[i[m]], g[j[m]])) < 1e-6).all())
 
 
-def test_a_block_longer_than_the_margin_keeps_what_the_neighbour_saw() -> None:
-    # A owns a terraced row but its window ends at x = 120; B's window sees the row to x = 160
-    a = _frame([box(60, 10, 120, 22)], CORE_A)  # centroid 90: owned by A
-    b = _frame([box(70, 10.2, 160, 22)], CORE_B)  # centroid 115: owned by B as well
-    c = _frame([box(60.3, 10, 120, 22)], CORE_B)  # a third outline, 0.3 m off A's: a sliver
-    out = resolve_seams([a, b, c], min_area_m2=15.0)
-    covered = shapely.union_all(out.geometry.values)
-    assert covered.covers(box(60.5, 10.5, 159.5, 21.5))  # nothing of the row is lost
-    assert len(out) == 1  # one outline, grown by what B saw beyond A's window; no sliver
-    g = out.geometry.values[0]
-    assert g.geom_type == "Polygon" and out["area_m2"].iloc[0] == pytest.approx(g.area, abs=0.01)
-    assert out["id"].iloc[0] == building_ids([g])[0]  # the id follows the grown outline
+def test_a_building_seen_by_both_tiles_comes_out_once_from_each_core() -> None:
+    a = _frame([box(95, 10, 103, 30)], CORE_A)
+    b = _frame([box(95.2, 10, 103.4, 30)], CORE_B)  # B's outline: 0.2 m / 0.4 m off
+    out = _stitch([a, b])
+    assert len(out) == 1 and "owned" not in out.columns
+    g = out.geometry.iloc[0]
+    # west of the seam A's outline, east of it B's
+    assert g.bounds == pytest.approx((95.0, 10.0, 103.4, 30.0))
+    assert out["area_m2"].iloc[0] == pytest.approx(g.area, abs=0.01)
+    assert out["id"].iloc[0] == building_ids([g])[0]
+
+
+def test_the_result_does_not_depend_on_the_tile_order() -> None:
+    a = _frame([box(89.8, 10, 110, 30), box(10, 10, 30, 30)], CORE_A)
+    b = _frame([box(90, 10, 110.4, 30)], CORE_B)
+    first = _stitch([a, b]).sort_values("id")
+    second = resolve_seams([b, a], [CORE_B, CORE_A], [WIN_B, WIN_A]).sort_values("id")
+    assert first["id"].tolist() == second["id"].tolist()
+    assert shapely.equals(first.geometry.to_numpy(), second.geometry.to_numpy()).all()
+
+
+def test_u_shape_whose_point_on_surface_jumps_comes_out_once() -> None:
+    # the seed-502 regression: neither or both tiles "owned" it by point_on_surface
+    for arm_a, arm_b in ((7.8, 8.2), (8.2, 7.8)):
+        out = _stitch([_frame([_u(arm_a)], CORE_A), _frame([_u(arm_b)], CORE_B)])
+        assert len(out) == 1
+        assert out.geometry.iloc[0].geom_type == "Polygon"
+
+
+def test_a_block_longer_than_both_margins_comes_out_whole() -> None:
+    # a terraced row from x = 30 to 190: each window cuts it off, at 120 and at 80 (Alexandria:
+    # two tiles each owned a cut-off outline and both were kept, overlapping by 2100 m2)
+    a = _frame([box(30, 10, 120, 22)], CORE_A)
+    b = _frame([box(80, 10.2, 190, 22)], CORE_B)
+    out = _stitch([a, b])
+    assert len(out) == 1
+    g = out.geometry.iloc[0]
+    assert g.geom_type == "Polygon"
+    assert g.covers(box(30.5, 10.5, 189.5, 21.5))
+    assert g.area == pytest.approx(70 * 12 + 90 * 11.8, abs=0.01)  # A's part, then B's
+
+
+def test_a_sliver_across_the_seam_is_filled_from_the_neighbour() -> None:
+    # B dropped its 1 m x 12 m part of the building (below min_area in its window): A's
+    # outline fills B's core there, so the building is not cut at the seam
+    a = _frame([box(60, 10, 101, 22)], CORE_A)
+    b = _frame([box(150, 10, 170, 30)], CORE_B)  # another building, not this one
+    out = _stitch([a, b])
+    assert len(out) == 2
+    assert out.geometry.iloc[int(np.argmax(out.area))].bounds == pytest.approx((60, 10, 101, 22))
+
+
+def test_each_core_keeps_its_own_tiles_split_of_touching_buildings() -> None:
+    # A sees two touching buildings in its core; B sees them, in its margin, as one blob
+    a = _frame([box(40, 10, 60, 30), box(60, 10, 80, 30)], CORE_A)
+    b = _frame([box(40, 10, 80, 30)], CORE_B)
+    out = _stitch([a, b])
+    assert len(out) == 2 and _no_overlaps(out)
+
+
+def test_a_neighbour_merging_at_its_window_edge_does_not_merge_a_core_building() -> None:
+    # sample seed 502 at a 16 m margin: A separates a building crossing the seam (x 90-110)
+    # from a touching one in its core (x 82-90); B, seeing the latter at its window's edge,
+    # merges the two. B's outline may join the seam-crossing building, not the other one.
+    a = _frame([box(90, 10, 110, 30), box(82, 10, 90, 30)], CORE_A)
+    b = _frame([box(82, 10, 110.2, 30)], CORE_B)
+    out = _stitch([a, b]).sort_values("area_m2")
+    assert len(out) == 2 and _no_overlaps(out)
+    assert out.geometry.iloc[0].bounds == (82, 10, 90, 30)
+    assert out.geometry.iloc[1].bounds == pytest.approx((90, 10, 110.2, 30))
+
+
+def test_pieces_one_float_gap_apart_become_one_polygon() -> None:
+    # cores whose shared border differs by float round-off (3e-14 m): not a MultiPolygon
+    core_a = (0.0, 0.0, 99.99999999999997, 100.0)
+    a = _frame([box(60, 10, 110, 22)], core_a)
+    b = _frame([box(90, 10, 140, 22)], CORE_B)
+    out = resolve_seams([a, b], [core_a, CORE_B], WINDOWS)
+    assert len(out) == 1 and out.geometry.iloc[0].geom_type == "Polygon"
+    assert out.geometry.iloc[0].area == pytest.approx(80 * 12, abs=0.01)
 
 
 def test_neighbours_and_distinct_buildings_are_kept() -> None:
     a = _frame([box(10, 10, 30, 30), box(95, 50, 99.5, 60)], CORE_A)
     b = _frame([box(100.5, 50, 120, 60), box(150, 10, 170, 30)], CORE_B)  # touching the seam
-    out = resolve_seams([a, b])
-    assert len(out) == 4
-    assert resolve_seams([a.iloc[:0], b.iloc[:0]]).empty
+    out = _stitch([a, b])
+    assert len(out) == 4 and _no_overlaps(out)
+    # a building inside one core is kept exactly as its tile outlined it
+    assert shapely.equals(out.geometry.to_numpy(), np.array([*a.geometry, *b.geometry])).all()
+    assert _stitch([a.iloc[:0], b.iloc[:0]]).empty
+
+
+def test_a_building_only_in_a_margin_belongs_to_the_core_tile() -> None:
+    # A sees something in its margin (in B's core) that B, seeing it with full context, rejected
+    a = _frame([box(105, 50, 115, 60)], CORE_A)
+    out = _stitch([a, _frame([box(150, 10, 170, 30)], CORE_B)])
+    assert len(out) == 1 and out.geometry.iloc[0].bounds == (150, 10, 170, 30)
 
 
 @pytest.mark.slow

@@ -2,9 +2,10 @@
 
 Per window: DSM (percentile of returns near cell centres, small gaps filled), DTM (linear TIN
 of ground points at cell centres, with the mask of cells that had no ground point), mean RGB
-orthophoto (when the cloud has colour), the majority class and the share of split pulses.
-Every product of a core cell depends only on points within ``params.required_overlap_m()`` of
-it, except DTM holes wider than that (see ``docs/pointcloud.md``).
+orthophoto (when the cloud has colour), the majority class, the share of split pulses and the
+plane-fit residual of the first returns. Every product of a core cell depends only on points
+within ``params.required_overlap_m()`` of it, except DTM holes wider than that (see
+``docs/pointcloud.md``).
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pipeline.pointcloud.dsm import dsm_from_records
 from pipeline.pointcloud.fill import fill_small_gaps, tin_interpolate
 from pipeline.pointcloud.ground import ground_points_by_filter
 from pipeline.pointcloud.params import PointCloudParams
+from pipeline.pointcloud.planarity import plane_residual
 from pipeline.pointcloud.reader import PointCloudSurvey
 from pipeline.pointcloud.returns import multi_return_share
 
@@ -60,6 +62,12 @@ class PointCloudRasters:
         (:func:`~pipeline.pointcloud.returns.multi_return_share`, first returns, withheld and
         noise excluded); NaN where no such pulse. High in tree crowns, ~0 on roofs; 0
         everywhere for clouds without return information. None when not computed.
+    plane_residual:
+        float32 RMS residual (metres) of the least-squares plane through the first/only
+        returns of the cell's 3 x 3 neighbourhood
+        (:func:`~pipeline.pointcloud.planarity.plane_residual`, same point selection); NaN
+        with fewer than 6 such points. A few cm inside roof facets, tens of cm in tree crowns.
+        None when not computed.
     """
 
     dsm: np.ndarray
@@ -72,6 +80,7 @@ class PointCloudRasters:
     point_count: np.ndarray
     ground_source: str
     multi_return_share: np.ndarray | None = None
+    plane_residual: np.ndarray | None = None
 
 
 def ground_source(survey: PointCloudSurvey, params: PointCloudParams) -> str:
@@ -169,6 +178,7 @@ def rasterise_records(
         point_count=np.minimum(count, np.iinfo(np.uint16).max).astype(np.uint16),
         ground_source=source,
         multi_return_share=multi_return_share(records, shape, returns="first"),
+        plane_residual=plane_residual(records, shape, resolution_m),
     )
 
 

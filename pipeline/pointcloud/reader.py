@@ -52,7 +52,9 @@ class PointCloudFileInfo:
     """What one LAS/LAZ file holds (header plus what the validating pass found).
 
     Bounds are ``(xmin, ymin, zmin, xmax, ymax, zmax)`` of the points, in the file CRS, metres.
-    ``class_counts[k]`` counts points of ASPRS class ``k`` (length 256).
+    ``class_counts[k]`` counts points of ASPRS class ``k`` (length 256); ``max_returns`` is
+    the largest ``number_of_returns`` of a point (1 or 0 for photogrammetric clouds, which have
+    no pulses).
     """
 
     path: str
@@ -66,6 +68,7 @@ class PointCloudFileInfo:
     class_counts: tuple[int, ...]
     has_rgb_field: bool
     rgb_max: int
+    max_returns: int = 1
 
     @property
     def has_rgb(self) -> bool:
@@ -113,6 +116,11 @@ class PointCloudSurvey:
     @property
     def rgb_max(self) -> int:
         return max(f.rgb_max for f in self.files)
+
+    @property
+    def has_pulses(self) -> bool:
+        """True for lidar: some pulse returned more than once (photogrammetry has no pulses)."""
+        return any(f.max_returns > 1 for f in self.files)
 
     def has_class(self, classes: Sequence[int]) -> bool:
         return any(f.has_class(classes) for f in self.files)
@@ -291,7 +299,7 @@ def scan_point_cloud(
     counts = np.zeros(256, dtype=np.int64)
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    rgb_max = 0
+    rgb_max = max_returns = 0
     n = 0
     for chunk in iter_chunks(path, chunk_points=chunk_points):
         xyz = (chunk.x, chunk.y, chunk.z)
@@ -321,6 +329,8 @@ def scan_point_cloud(
         counts += np.bincount(chunk.classification, minlength=256)
         if chunk.rgb is not None and len(chunk):
             rgb_max = max(rgb_max, int(chunk.rgb.max()))
+        if len(chunk):
+            max_returns = max(max_returns, int(chunk.number_of_returns.max()))
         n += len(chunk)
     if n == 0:
         raise InputDataError("the file holds no points", path=path, field="point_count")
@@ -336,6 +346,7 @@ def scan_point_cloud(
         class_counts=tuple(int(c) for c in counts),
         has_rgb_field={"red", "green", "blue"} <= dims,
         rgb_max=rgb_max,
+        max_returns=max_returns,
     )
 
 

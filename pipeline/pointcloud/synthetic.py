@@ -1,5 +1,5 @@
-"""Small synthetic LAS/LAZ scenes for tests and benchmarks (ground plane, box buildings and
-flat-topped canopies whose pulses split)."""
+"""Small synthetic LAS/LAZ scenes for tests and benchmarks (ground plane, box buildings,
+flat-topped canopies whose pulses split and dense crowns whose rough tops return once)."""
 
 from __future__ import annotations
 
@@ -25,6 +25,8 @@ def synthetic_points(
         (35.0, 30.0, 47.0, 38.0, 9.0),
     ),
     canopies: tuple[tuple[float, float, float, float, float], ...] = (),
+    dense_crowns: tuple[tuple[float, float, float, float, float], ...] = (),
+    crown_roughness_m: float = 0.3,
     rgb: bool = True,
     seed: int = 0,
 ) -> dict[str, np.ndarray]:
@@ -33,7 +35,11 @@ def synthetic_points(
     Ground points are class 2, roof points class 6; colour encodes the class (16 bit).
     ``canopies`` (same tuples) are tree crowns with a smooth, flat top: every pulse there
     returns twice, first from the top (class 5) and then from the ground (class 2), as
-    lidar pulses do in leaf-off crowns.
+    lidar pulses do in leaf-off crowns. ``dense_crowns`` (same tuples) are crowns no pulse
+    gets through: every pulse returns once (class 5, ``number_of_returns`` 1, no ground return
+    below), from a rough top: ``height_m`` above the ground plus independent Gaussian noise of
+    standard deviation ``crown_roughness_m`` (metres) per return (leaves and twigs). Without
+    ``dense_crowns`` the scene (and the random stream) is the same as before the option.
     """
     rng = np.random.default_rng(seed)
     n = int(size_m * size_m * density_per_m2)
@@ -56,6 +62,12 @@ def synthetic_points(
         z[on] = ground_z(x[on], y[on]) + h + rng.normal(0, 0.02, int(on.sum()))
         cls[on] = 5
         n_returns[on] = 2
+    for dx0, dy0, dx1, dy1, h in dense_crowns:
+        on = (x >= origin[0] + dx0) & (x < origin[0] + dx1) & (y >= origin[1] + dy0)
+        on &= y < origin[1] + dy1
+        z[on] = ground_z(x[on], y[on]) + h + rng.normal(0, crown_roughness_m, int(on.sum()))
+        cls[on] = 5
+        n_returns[on] = 1
     if extra:
         gx, gy, gz = (np.concatenate(a) for a in zip(*extra, strict=True))
         x, y, z = np.concatenate([x, gx]), np.concatenate([y, gy]), np.concatenate([z, gz])

@@ -7,6 +7,8 @@ Rasters come in as a dict of arrays of one padded window on the working grid:
 ``dsm``    (H, W) float32 metres (vertical datum of the survey), nodata -9999 or NaN
 ``nir``    (2, H, W) uint8 near infrared + alpha (0 = nodata), or (H, W) uint8 or float; optional
 ``multi_return``  (H, W) float32 share of split lidar pulses 0..1, nodata -9999 or NaN; optional
+``plane_residual``  (H, W) float32 RMS of a plane fitted to the lidar first returns around the
+                    cell, metres, nodata -9999 or NaN; optional
 
 :func:`layers_from_rasters` turns them into float32 layers with NaN as nodata;
 :func:`build_channels` derives the channels a card names at the pixel size of the layers:
@@ -232,7 +234,7 @@ def window_layers(
             else:
                 layers[name] = _spectral_float(band, ok)
                 valid[name] = np.isfinite(layers[name])
-    for name in ("ndsm", "dsm", "multi_return"):
+    for name in ("ndsm", "dsm", "multi_return", "plane_residual"):
         if name in rasters and (want is None or name in want):
             a = np.asarray(rasters[name], dtype=np.float32)
             bad = ~np.isfinite(a) | (a == np.float32(NODATA_M))

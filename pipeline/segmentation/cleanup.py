@@ -133,6 +133,38 @@ def label_instances(
     return out
 
 
+def drop_nonplanar(
+    labels: np.ndarray,
+    residual: np.ndarray,
+    seed_max_m: float,
+    min_share: float,
+    *,
+    min_cells: int = 10,
+) -> np.ndarray:
+    """``labels`` without the instances that hold no planar roof.
+
+    ``residual`` (same grid as ``labels``): RMS residual of a plane fitted to the lidar first
+    returns around each cell, metres, NaN = unknown (the ingest's ``plane_residual``). A cell at
+    or below ``seed_max_m`` is a roof seed. Every roof, pitched or flat, has such cells in its
+    interior (edges, ridges and rooftop clutter read 0.2-1 m); a dense tree crown has almost
+    none. An instance with at least ``min_cells`` known cells and a seed share below
+    ``min_share`` is removed (set to 0); instances with fewer known cells are kept.
+    """
+    n = int(labels.max()) + 1
+    if n < 2:
+        return labels
+    known = np.isfinite(residual)
+    seed = known & (residual <= seed_max_m)
+    lab = labels.ravel()
+    n_known = np.bincount(lab, weights=known.ravel(), minlength=n)
+    n_seed = np.bincount(lab, weights=seed.ravel(), minlength=n)
+    drop = (n_known >= min_cells) & (n_seed < min_share * n_known)
+    drop[0] = False
+    if not drop.any():
+        return labels
+    return np.where(drop[labels], 0, labels).astype(labels.dtype, copy=False)
+
+
 def grow_labels(labels: np.ndarray, mask: np.ndarray, iterations: int) -> np.ndarray:
     """Grow int labels into unlabelled ``mask`` pixels by up to ``iterations`` 3x3 dilations.
 

@@ -60,6 +60,21 @@ class SegmentParams(BaseModel):
     multi_return_in_fused: bool = Field(
         True, description="Apply the multi-return gate to the model too (always used by the rule)."
     )
+    planar_seed_max_m: float | None = Field(
+        0.05,
+        description="Planar-roof test, lidar surveys (the plane_residual layer): a cell whose "
+        "first returns fit a plane to this RMS, metres, is a roof seed; building instances "
+        "with too few seeds (planar_min_share) are dropped (dense tree crowns). None = no test.",
+    )
+    planar_min_share: float = Field(
+        0.02,
+        ge=0.0,
+        le=1.0,
+        description="Smallest share of roof seeds among an instance's cells with a residual.",
+    )
+    planar_in_fused: bool = Field(
+        True, description="Apply the planar-roof test to the model's instances too."
+    )
     roughness_max_m: float | None = Field(
         0.15, description="Roughness gate centre (windowed median), metres; None = no gate."
     )

@@ -1,14 +1,14 @@
-"""One footprint per building across tile seams.
+"""One footprint per building across tile seams: each core keeps its own tile's outlines.
 
-Each tile segments its padded window and reports every footprint of it, flagged ``owned``
-when its centroid lies in the tile's core. Two tiles see a building crossing their seam
-through different windows, so their outlines of it differ by a few pixels. Ownership by the
-centroid (a continuous function of the outline) keeps those differences from mattering except
-within centimetres of a border; ownership by ``point_on_surface``, which jumps between the arms
-of an L- or U-shaped outline, dropped such buildings from every tile (sample seed 502).
-:func:`resolve_seams` settles the rest: a building owned twice keeps one outline, a building
-nobody owns keeps a candidate's, and a block longer than the margin, cut off in its owner's
-window, keeps what the neighbours' outlines add (Alexandria's terraced rows).
+Each tile segments its padded window and reports every footprint of it. Two tiles see a
+building that crosses their seam through different windows, so their outlines of it differ by
+a few pixels, and a block longer than the margin is cut off at the edge of a window.
+:func:`resolve_seams` stitches the outlines along the cores: inside a tile's core only that
+tile's outlines count (its window holds the core with the whole margin around it, so it sees
+that part of every building with the most context), and the pieces of one building in
+neighbouring cores are joined across the seam. A footprint's centroid, not the tiling, decides
+nothing here, so a block of any length comes out once and whole, and L- or U-shaped buildings
+whose ``point_on_surface`` jumps between arms (sample seed 502) are no special case.
 
 All geometry in the working CRS (metres).
 """
@@ -26,16 +26,24 @@ from scipy.sparse.csgraph import connected_components
 
 from pipeline.segmentation.ids import building_ids
 
-#: Two footprints from different tiles are one building seen twice when this share of the
-#: smaller one lies inside the larger.
+BBox = tuple[float, float, float, float]
+
+#: Two footprints from different tiles are one building seen twice when their intersection is
+#: at least this share of the smaller one's part inside the other tile's window (what both
+#: tiles saw of it: a block cut off by one window is compared where both windows look).
 SAME_BUILDING_SHARE = 0.5
 
-#: A dropped footprint's remainder beyond the kept ones counts where it is at least twice
-#: this wide, metres (narrower: the sliver between two outlines of one building).
-REMAINDER_OPENING_M = 1.0
+#: Precision grid of the clipped and stitched outlines, metres: the pieces of a building that
+#: two tiles outline meet exactly on the seam instead of 1e-14 m apart.
+STITCH_GRID_M = 0.001
 
 
-def in_core(points: np.ndarray, core_bounds: tuple[float, float, float, float]) -> np.ndarray:
+#: Pieces of two tiles closer than this, metres, meet on the seam (float round-off of the
+#: shared core border).
+SEAM_TOUCH_M = 0.01
+
+
+def in_core(points: np.ndarray, core_bounds: BBox) -> np.ndarray:
     """Whether (N, 2) x/y points (metres, working CRS) lie in the core.
 
     Half-open like the tiling: left inclusive, right exclusive, top inclusive, bottom exclusive
@@ -46,115 +54,129 @@ def in_core(points: np.ndarray, core_bounds: tuple[float, float, float, float]) 
     return (x >= left) & (x < right) & (y > bottom) & (y <= top)
 
 
-def resolve_seams(
-    frames: Sequence[gpd.GeoDataFrame], *, min_area_m2: float = 15.0
-) -> gpd.GeoDataFrame:
-    """Concatenate tile frames (each with a bool ``owned`` column) into one footprint each.
+def _polygonal(geoms: np.ndarray) -> np.ndarray:
+    """The polygonal part of each geometry (clipping along a shared edge can add lines)."""
+    out = geoms.copy()
+    mixed = shapely.get_type_id(out) == shapely.GeometryType.GEOMETRYCOLLECTION
+    for k in np.flatnonzero(mixed):
+        parts = shapely.get_parts(out[k])
+        polys = parts[np.isin(shapely.get_type_id(parts), [3, 6])]
+        out[k] = shapely.union_all(polys, grid_size=STITCH_GRID_M) if len(polys) else None
+    return out
 
-    Footprints from different tiles that are the same building (``SAME_BUILDING_SHARE``) form
-    groups. A group keeps its owned footprints, minus the larger-id one of every owned pair
-    (the building was owned twice); a group without an owned footprint keeps the candidates of
-    the one tile holding most of its area (no tile owned it). What a dropped footprint covers
-    beyond the kept ones is added where it is a building part (at least ``min_area_m2`` and
-    2 m wide, :func:`_extend`): a block longer than the tile margin is cut off in its owner's
-    window, and the neighbours' outlines hold the rest. Deterministic: ids derive from the
-    geometry. Returns the frames' columns without ``owned``: the kept rows in input order
-    (grown ones with new ids), then any remainders that touch no kept footprint.
+
+def resolve_seams(
+    frames: Sequence[gpd.GeoDataFrame],
+    cores: Sequence[BBox],
+    windows: Sequence[BBox],
+    *,
+    min_area_m2: float = 15.0,
+) -> gpd.GeoDataFrame:
+    """One footprint per building from the tiles' frames (working CRS, metres).
+
+    ``frames[k]`` holds every footprint of tile ``k``'s padded window ``windows[k]``
+    (left, bottom, right, top); ``cores[k]`` is its core (the cores partition the survey).
+
+    1. Each footprint's *piece* is its part inside its own tile's core.
+    2. Footprints of different tiles are the same building when their intersection covers
+       ``SAME_BUILDING_SHARE`` of the smaller one's part inside the other's window. Pieces of
+       the same building join where they meet on the seam (connected components); pieces of
+       one tile join only through another tile that sees them as one building across it.
+    3. Where a footprint reaches into a neighbour's core and the neighbour has no footprint of
+       that building at all (e.g. its part there was below ``min_area_m2`` in its window),
+       the footprint's part there is added: a building is not cut at a seam.
+    4. Each group's pieces are united on a ``STITCH_GRID_M`` grid; separate parts of at least
+       ``min_area_m2`` are footprints of their own, smaller ones go.
+
+    A building that lies in one core keeps its tile's outline unchanged. Ids derive from the
+    geometry, so reruns and a changed neighbouring tile give the same ids; ``area_m2`` is
+    recomputed, ``confidence`` is area-weighted over the pieces, the other columns come from
+    the largest piece. Returns the frames' columns without ``owned``.
     """
-    if not any(len(f) for f in frames):
+    if not len(frames) == len(cores) == len(windows):
+        raise ValueError("resolve_seams needs one core and one window per frame")
+    used = [k for k, f in enumerate(frames) if len(f)]
+    if not used:
         out = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
         return gpd.GeoDataFrame(out.drop(columns="owned", errors="ignore"))
-    frames = [f for f in frames if len(f)]
-    tile = np.concatenate([np.full(len(f), k) for k, f in enumerate(frames)])
-    allf = gpd.GeoDataFrame(pd.concat(frames, ignore_index=True), crs=frames[0].crs)
-    owned = allf["owned"].to_numpy(bool)
+    crs = frames[used[0]].crs
+    allf = pd.concat([frames[k] for k in used], ignore_index=True)
+    allf = gpd.GeoDataFrame(allf.drop(columns="owned", errors="ignore"), crs=crs)
+    tile = np.concatenate([np.full(len(frames[k]), k) for k in used])
     geoms = allf.geometry.to_numpy()
-    area = shapely.area(geoms)
-    ids = allf["id"].astype(str).to_numpy()
+    core_box = shapely.box(*np.asarray(cores, np.float64).T)
+    win_box = shapely.box(*np.asarray(windows, np.float64).T)
+
+    # 1. pieces: most footprints lie inside their core and stay as they are
+    piece = geoms.copy()
+    cut = ~shapely.within(geoms, core_box[tile])
+    piece[cut] = _polygonal(
+        shapely.intersection(geoms[cut], core_box[tile[cut]], grid_size=STITCH_GRID_M)
+    )
+    has_piece = shapely.area(piece) > 0
+
+    # 2. the same building in two tiles, compared where both windows look
     i, j = shapely.STRtree(geoms).query(geoms, predicate="intersects")
     pair = (i < j) & (tile[i] != tile[j])
     i, j = i[pair], j[pair]
     inter = shapely.area(shapely.intersection(geoms[i], geoms[j]))
-    same = inter >= SAME_BUILDING_SHARE * np.minimum(area[i], area[j])
-    i, j = i[same], j[same]
-    n = len(allf)
-    keep = owned.copy()
-    both = owned[i] & owned[j]
-    # owned twice: the larger id goes (either outline is whole; the id rule makes it stable)
-    keep[np.where(ids[i[both]] > ids[j[both]], i[both], j[both])] = False
-    _, group = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)))
-    has_owner = np.bincount(group, weights=owned, minlength=group.max() + 1) > 0
-    orphan = ~has_owner[group]
-    if orphan.any():
-        # per orphan group, the tile with most of its area keeps its candidates
-        key = group[orphan] * len(frames) + tile[orphan]
-        uniq, inv = np.unique(key, return_inverse=True)
-        tile_area = np.bincount(inv, weights=area[orphan])
-        g_of = uniq // len(frames)
-        order = np.lexsort((uniq % len(frames), -tile_area, g_of))
-        first = order[np.r_[True, g_of[order][1:] != g_of[order][:-1]]]
-        keep[np.flatnonzero(orphan)[np.isin(inv, first)]] = True
-    out = allf.loc[keep].drop(columns="owned").reset_index(drop=True)
-    out = _extend(out, allf.loc[~keep].drop(columns="owned"), min_area_m2)
-    return gpd.GeoDataFrame(out, geometry="geometry", crs=frames[0].crs)
+    seen_i = shapely.area(shapely.intersection(geoms[i], win_box[tile[j]]))
+    seen_j = shapely.area(shapely.intersection(geoms[j], win_box[tile[i]]))
+    same = (inter > 0) & (inter >= SAME_BUILDING_SHARE * np.minimum(seen_i, seen_j))
+    si, sj = i[same], j[same]
+    # pieces join only where they meet on the seam: a building that lies in one core keeps
+    # its own tile's outline, even when a neighbour, seeing it at its window's edge, merged it
+    # with a building crossing the seam
+    link = has_piece[si] & has_piece[sj]
+    link[link] = shapely.dwithin(piece[si[link]], piece[sj[link]], SEAM_TOUCH_M)
+    n = len(geoms)
+    adj = coo_matrix((np.ones(int(link.sum())), (si[link], sj[link])), shape=(n, n))
+    _, group = connected_components(adj, directed=False)
 
+    # 3. a footprint reaching into a core whose tile has nothing of that building
+    m, c = shapely.STRtree(core_box).query(geoms, predicate="intersects")
+    spill = has_piece[m] & (c != tile[m])
+    m, c = m[spill], c[spill]
+    n_tiles = len(frames)
+    seen_by = np.concatenate([si * n_tiles + tile[sj], sj * n_tiles + tile[si]])
+    unseen = ~np.isin(m * n_tiles + c, seen_by)
+    m, c = m[unseen], c[unseen]
+    fill = _polygonal(shapely.intersection(geoms[m], core_box[c], grid_size=STITCH_GRID_M))
+    ok = shapely.area(fill) > 0
+    src = np.concatenate([np.flatnonzero(has_piece), m[ok]])
+    parts = np.concatenate([piece[has_piece], fill[ok]])
 
-def _extend(
-    kept: gpd.GeoDataFrame, dropped: gpd.GeoDataFrame, min_area_m2: float
-) -> gpd.GeoDataFrame:
-    """``kept`` grown by what the dropped footprints cover beyond it, where that is a building.
-
-    A dropped footprint's remainder outside every kept one, opened by ``REMAINDER_OPENING_M``
-    (which removes the slivers two outlines of one building leave along each other), counts
-    where a part has ``min_area_m2``. A part touching the kept footprint that the dropped one
-    overlaps most joins it (the block comes out whole, as from one window); other parts become
-    footprints of their own. Dropped footprints are taken in id order. Changed and new rows
-    get their id from the geometry and ``area_m2`` recomputed.
-    """
-    if not len(dropped) or not len(kept):
-        return kept
-    # most dropped footprints lie inside kept ones: only the rest are looked at
-    kg, dg = kept.geometry.to_numpy(), dropped.geometry.to_numpy()
-    d, k = shapely.STRtree(kg).query(dg, predicate="intersects")
-    inter = shapely.area(shapely.intersection(dg[d], kg[k]))
-    covered = np.bincount(d, weights=inter, minlength=len(dg))
-    todo = np.flatnonzero(shapely.area(dg) - covered >= min_area_m2)
-    if not todo.size:
-        return kept
-    todo = todo[np.argsort(dropped["id"].astype(str).to_numpy()[todo], kind="stable")]
-    geoms = list(kg)
-    changed: set[int] = set()
-    extra: list[pd.Series] = []
-    r = REMAINDER_OPENING_M
-    for j in todo:
-        g = dg[j]
-        hosts = k[d == j]
-        near = [geoms[h] for h in hosts] + [e.geometry for e in extra if e.geometry.intersects(g)]
-        rem = g.difference(shapely.union_all(near)) if near else g
-        opened = rem.buffer(-r, join_style="mitre").buffer(r, join_style="mitre")
-        parts = shapely.get_parts(shapely.intersection(opened, rem))
-        parts = [p for p in parts if p.geom_type == "Polygon" and p.area >= min_area_m2]
-        host = int(hosts[np.argmax(inter[d == j])]) if hosts.size else None
-        for part in parts:
-            grown = shapely.union_all([geoms[host], part]) if host is not None else None
-            if grown is not None and grown.geom_type == "Polygon":
-                geoms[host] = grown
-                changed.add(host)
-            else:
-                row = dropped.iloc[j].copy()
-                row["geometry"] = part
-                extra.append(row)
-    out = kept.copy()
-    if changed:
-        rows = sorted(changed)
-        out.loc[out.index[rows], "geometry"] = [geoms[h] for h in rows]
-    if extra:
-        out = pd.concat([out, gpd.GeoDataFrame(extra, crs=kept.crs)], ignore_index=True)
-        rows = sorted(changed) + list(range(len(kept), len(out)))
-    else:
-        rows = sorted(changed)
+    # 4. unite each group's pieces
+    g_of = group[src]
+    order = np.argsort(g_of, kind="stable")
+    src, parts, g_of = src[order], parts[order], g_of[order]
+    starts = np.flatnonzero(np.r_[True, g_of[1:] != g_of[:-1]])
+    ends = np.r_[starts[1:], len(g_of)]
+    conf = allf["confidence"].to_numpy(float) if "confidence" in allf else None
+    part_area = shapely.area(parts)
+    rows: list[int] = []
+    out_geoms: list[object] = []
+    out_conf: list[float] = []
+    for s, e in zip(starts, ends, strict=True):
+        if e - s == 1 and not cut[src[s]]:
+            united = parts[s]  # one untouched outline: kept exactly
+        else:
+            united = shapely.union_all(parts[s:e], grid_size=STITCH_GRID_M)
+        lead = src[s + int(np.argmax(part_area[s:e]))]
+        w = part_area[s:e]
+        for poly in shapely.get_parts(united):
+            if poly.geom_type != "Polygon" or poly.area < min_area_m2:
+                continue
+            rows.append(int(lead))
+            out_geoms.append(poly)
+            if conf is not None:
+                out_conf.append(float(np.average(conf[src[s:e]], weights=w)))
+    out = allf.iloc[rows].reset_index(drop=True)
+    out = gpd.GeoDataFrame(out, geometry=out_geoms, crs=crs)
     if rows:
-        g = out.geometry.to_numpy()[rows]
-        out.loc[out.index[rows], "id"] = building_ids(list(g))
-        out.loc[out.index[rows], "area_m2"] = shapely.area(g).round(2)
-    return gpd.GeoDataFrame(out, geometry="geometry", crs=kept.crs)
+        g = out.geometry.to_numpy()
+        out["id"] = building_ids(list(g))  # ties between tiles' outlines settled once, here
+        out["area_m2"] = shapely.area(g).round(2)
+        if conf is not None:
+            out["confidence"] = np.round(np.asarray(out_conf), 4)
+    return out

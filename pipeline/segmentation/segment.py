@@ -8,10 +8,9 @@ The segment stage calls, per tile::
                                core_bounds=tile.core_bounds(grid), flag_owned=True,
                                source=card.source, crs=crs)
 
-and joins the per-tile frames with :func:`pipeline.segmentation.seams.resolve_seams`: a
-footprint is owned by the tile whose core contains its centroid, so it comes out once, whole,
-when the padded margin is at least the largest distance from a building's centroid to its
-outline (plus model context).
+and stitches the per-tile frames along the tile cores with
+:func:`pipeline.segmentation.seams.resolve_seams`, so a building crossing tile borders comes
+out once, whole.
 """
 
 from __future__ import annotations
@@ -38,6 +37,7 @@ from pipeline.segmentation.channels import (
 from pipeline.segmentation.channels import build_channels as _build
 from pipeline.segmentation.cleanup import (
     clean_mask,
+    drop_nonplanar,
     label_instances,
     merge_building_parts,
     split_step,
@@ -207,6 +207,18 @@ def segment_window(
         multi_return = None
         if params.multi_return_max is not None and "multi_return" in rasters:
             multi_return = window_layers(rasters, ["multi_return"])[0]["multi_return"]
+        # the planar-roof test's layer goes to the model grid by nearest neighbour (no averaging
+        # of residuals across a roof edge)
+        residual_m = None
+        if (
+            params.planar_seed_max_m is not None
+            and "plane_residual" in rasters
+            and params.fusion != "model"
+            and (rule or params.planar_in_fused)
+        ):
+            residual = window_layers(rasters, ["plane_residual"])[0]["plane_residual"]
+            rows_m, cols_m = m["ndsm"].shape
+            residual_m = cv2.resize(residual, (cols_m, rows_m), interpolation=cv2.INTER_NEAREST)
         # full-resolution validity: nDSM, plus the imagery the model reads
         valid_w = valid["ndsm"]
         if not rule:
@@ -277,6 +289,10 @@ def segment_window(
         )
         if interior is not None:  # split parts of one roof (same material) merge again
             labels_m = merge_building_parts(labels_m, m, params, gsd_m=card.gsd_m)
+        if residual_m is not None:
+            labels_m = drop_nonplanar(
+                labels_m, residual_m, params.planar_seed_max_m, params.planar_min_share
+            )
     with _timed(profile, "to_window_grid"):
         prob_w = to_window_grid(p.astype(np.float32, copy=False), shape)
         if prob_w is p:
@@ -322,8 +338,9 @@ def footprints_from_mask(
         (left, bottom, right, top) metres: keep only footprints whose centroid lies in this box
         (:func:`pipeline.segmentation.seams.in_core`), so tiles do not duplicate.
     flag_owned:
-        With ``core_bounds``: keep every footprint instead and add a bool column ``owned``
-        (centroid in the box) for :func:`pipeline.segmentation.seams.resolve_seams`.
+        With ``core_bounds``: keep every footprint instead (what
+        :func:`pipeline.segmentation.seams.resolve_seams` stitches) and add a bool column
+        ``owned`` (centroid in the box: the tile's own count of buildings).
 
     Returns
     -------

@@ -19,9 +19,10 @@ from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.seams import resolve_seams
 from pipeline.segmentation.segment import footprints_from_mask, segment_window
 
-#: Padded margin that keeps every building of the synthetic samples whole in the tile owning
-#: its centroid (largest centroid-to-outline distance 25-32 m) with model context.
-RECOMMENDED_OVERLAP_M = 32.0
+#: Padded margin: model context around each core. Buildings longer than it are stitched
+#: across the seams (:mod:`pipeline.segmentation.seams`); 16 m gives the footprints of one
+#: survey-wide window to IoU >= 0.99 on the samples and exactly on Alexandria and Delft.
+RECOMMENDED_OVERLAP_M = 16.0
 
 
 def segment_arrays(
@@ -41,7 +42,7 @@ def segment_arrays(
     ndsm = rasters["ndsm"]
     grid = WorkingGrid(crs=crs, transform=transform, width=ndsm.shape[1], height=ndsm.shape[0])
     prob = np.full(ndsm.shape, np.nan, np.float32)
-    frames = []
+    frames, cores, windows = [], [], []
     for tile in make_tiles(grid, tile_size_m=tile_size_m, overlap_m=overlap_m):
         pw = tile.padded
         rs = slice(int(pw.row_off), int(pw.row_off + pw.height))
@@ -60,11 +61,13 @@ def segment_arrays(
                 wt,
                 params=params,
                 core_bounds=tile.core_bounds(grid),
-                flag_owned=True,  # every footprint: resolve_seams decides
+                flag_owned=True,  # every footprint: resolve_seams stitches them
                 source=card.source,
                 crs=crs,
             )
         )
+        cores.append(tile.core_bounds(grid))
+        windows.append(tile.padded_bounds(grid))
         if profile is not None:
             profile["vectorise"] = profile.get("vectorise", 0.0) + time.perf_counter() - t0
         c = tile.core_in_padded
@@ -73,5 +76,6 @@ def segment_arrays(
             int(tile.core.row_off) : int(tile.core.row_off + tile.core.height),
             int(tile.core.col_off) : int(tile.core.col_off + tile.core.width),
         ] = p[r0 : r0 + int(c.height), c0 : c0 + int(c.width)]
-    gdf = gpd.GeoDataFrame(resolve_seams(frames, min_area_m2=params.min_area_m2), crs=crs)
+    gdf = resolve_seams(frames, cores, windows, min_area_m2=params.min_area_m2)
+    gdf = gpd.GeoDataFrame(gdf, crs=crs)
     return gdf, prob

@@ -14,7 +14,9 @@ the orthophoto is RGBA uint8 (alpha 0 = no data), the near-infrared image NIR + 
 ``dtm_interpolated`` is uint8 (1 = no ground point in the cell, value interpolated; 255 =
 nodata); ``classes`` is the majority ASPRS class (uint8, 0 = no point); ``multi_return`` the
 share of the cell's first returns whose pulse was split (float32 0..1, nodata where no pulse:
-high in tree crowns, ~0 on roofs).
+high in tree crowns, ~0 on roofs); ``plane_residual`` the RMS residual of the least-squares
+plane through the first returns of the cell's 3 x 3 neighbourhood (float32 metres, nodata where
+fewer than 6 points: a few cm inside roof facets, tens of cm in tree crowns).
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ LAYERS: dict[str, tuple[str, int, str, float | None]] = {
     "dtm_interpolated": ("rasters/dtm_interpolated.tif", 1, "uint8", 255),
     "classes": ("rasters/classes.tif", 1, "uint8", None),
     "multi_return": ("rasters/multi_return.tif", 1, "float32", ELEVATION_NODATA),
+    "plane_residual": ("rasters/plane_residual.tif", 1, "float32", ELEVATION_NODATA),
 }
 
 
@@ -201,11 +204,12 @@ def ingest_chunk(
         _write_layer(outputs["dtm_interpolated"], flag, wg, transform, "dtm_interpolated")
     if "classes" in outputs:
         _write_layer(outputs["classes"], pc["classes"], wg, transform, "classes")
-    if "multi_return" in outputs:
-        share = pc["multi_return"]
-        counts["multi_return"] = int(np.count_nonzero(np.isfinite(share)))
-        share = np.where(np.isfinite(share), share, ELEVATION_NODATA)
-        _write_layer(outputs["multi_return"], share, wg, transform, "multi_return")
+    for layer in ("multi_return", "plane_residual"):  # float32 cues, NaN -> nodata
+        if layer in outputs:
+            value = pc[layer]
+            counts[layer] = int(np.count_nonzero(np.isfinite(value)))
+            value = np.where(np.isfinite(value), value, ELEVATION_NODATA)
+            _write_layer(outputs[layer], value, wg, transform, layer)
     return {"valid_px": counts}
 
 

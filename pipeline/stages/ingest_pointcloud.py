@@ -71,8 +71,9 @@ def rasterise_point_cloud(
     """Rasters of one chunk core from its window's spill files (one per LAS/LAZ file).
 
     Returns float32 ``dsm``/``dtm`` (NaN = nodata), bool ``dtm_interpolated``, uint8
-    ``classes``, float32 ``multi_return`` (share of split pulses, NaN = no pulse) and, for
-    coloured clouds, a (4, h, w) uint8 RGBA ``ortho``.
+    ``classes``, float32 ``multi_return`` (share of split pulses, NaN = no pulse), float32
+    ``plane_residual`` (m, NaN = undefined) and, for coloured clouds, a (4, h, w) uint8 RGBA
+    ``ortho``.
     """
     parts = [np.load(p, mmap_mode="r") for p in spills]
     records = np.concatenate(parts) if parts else np.empty(0, dtype=SPILL_DTYPE)
@@ -93,6 +94,7 @@ def rasterise_point_cloud(
         "dtm_interpolated": r.dtm_interpolated[core],
         "classes": r.classes[core],
         "multi_return": r.multi_return_share[core] if r.multi_return_share is not None else None,
+        "plane_residual": r.plane_residual[core] if r.plane_residual is not None else None,
         "ortho": None,
     }
     if r.ortho is not None and r.ortho_valid is not None:

@@ -3,12 +3,12 @@
 Per tile (one dask task each) the padded window of the working-grid COGs (ortho, nDSM, DSM) goes
 through :func:`pipeline.segmentation.segment_window` (onnxruntime, one session per worker
 process, sliding windows aligned to a global grid so overlapping tiles agree) and
-:func:`~pipeline.segmentation.footprints_from_mask`, which flags the buildings whose centroid
-lies in the tile's core as owned: a building crossing tile borders comes out once, whole, when
-the margin (``stages.segment.overlap_m``, default 32 m) exceeds its reach from that point. A
-last step resolves the seams (:func:`pipeline.segmentation.seams.resolve_seams`) and merges the
-tiles' footprints into ``stages/segment/buildings.gpkg`` (working CRS; ``id``, ``area_m2``,
-``confidence``, ``source``) and their probability cores into
+:func:`~pipeline.segmentation.footprints_from_mask`; the tile reports every footprint of its
+window. A last step stitches them along the tile cores
+(:func:`pipeline.segmentation.seams.resolve_seams`: inside each core its own tile's outlines,
+joined across the seams, so a building crossing tile borders comes out once, whole) into
+``stages/segment/buildings.gpkg`` (working CRS; ``id``, ``area_m2``, ``confidence``,
+``source``) and their probability cores into
 ``rasters/building_probability.tif`` (uint8 ``round(p * 254)``, 255 = nodata, band scale 1/254
 so GDAL readers that apply scale/offset see 0-1).
 """
@@ -60,8 +60,8 @@ def quantise_probability(prob: np.ndarray) -> np.ndarray:
     return q.astype(np.uint8)
 
 
-# The stage's margin (32 m) is large, so small tiles repeat much work: a 100 m tile processes
-# 2.7x its core pixels, a 200 m tile 1.7x. Footprints and ids do not depend on the tiling (one
+# The stage's margin (16 m) makes small tiles repeat work: a 100 m tile processes 1.7x its
+# core pixels, a 200 m tile 1.35x. Footprints and ids do not depend on the tiling (one
 # polygon per building, ids from geometry).
 def segment_tile_size_m(workflow_tile_m: float, min_tile_m: float = 200.0) -> float:
     """Core tile edge of this stage, metres: the workflow's tile times the smallest k reaching
@@ -132,6 +132,8 @@ def segment_tile(
         skip.add("nir")
     if lib.multi_return_max is None:
         skip.add("multi_return")
+    if lib.planar_seed_max_m is None:
+        skip.add("plane_residual")
     wanted = set(rasters) - skip
     lap("load_model")
     with rasterio.Env(**GDAL_ENV):
@@ -191,21 +193,24 @@ def segment_tile(
 
 
 def segment_merge(
-    *, tiles: list[str], crs_wkt: str, out_path: str, min_area_m2: float = 15.0
+    *,
+    tiles: list[str],
+    cores: list[tuple[float, float, float, float]],
+    windows: list[tuple[float, float, float, float]],
+    crs_wkt: str,
+    out_path: str,
+    min_area_m2: float = 15.0,
 ) -> dict[str, Any]:
-    """Task: one footprint layer from the tiles' GeoJSON files (seams resolved)."""
+    """Task: one footprint layer from the tiles' GeoJSON files, stitched along the tile cores
+    (``cores``/``windows``: each tile's core and padded bounds, working CRS)."""
     from pipeline.segmentation.seams import resolve_seams
 
-    frames = [gpd.read_file(t) for t in tiles]
-    frames = [f.set_crs(crs_wkt, allow_override=True) for f in frames if len(f)]
-    if frames:
-        merged = resolve_seams(frames, min_area_m2=min_area_m2)
+    frames = [gpd.read_file(t).set_crs(crs_wkt, allow_override=True) for t in tiles]
+    if any(len(f) for f in frames):
+        merged = resolve_seams(frames, cores, windows, min_area_m2=min_area_m2)
     else:
         merged = gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs_wkt)
     merged = merged.set_crs(crs_wkt, allow_override=True)[COLUMNS]
-    if not merged["id"].is_unique:
-        dup = merged["id"][merged["id"].duplicated()].iloc[0]
-        raise RuntimeError(f"building id {dup} appears in two tiles: tile ownership failed")
     merged = merged.sort_values("id").reset_index(drop=True)
     write_gpkg({"buildings": merged}, out_path)
     sources = sorted(set(merged["source"])) if len(merged) else []
@@ -313,7 +318,7 @@ class SegmentStage:
         params = stage.model_dump(mode="json")
         rasters = {
             r: str(ctx.path(r))
-            for r in ("ortho", "nir", "ndsm", "dsm", "multi_return")
+            for r in ("ortho", "nir", "ndsm", "dsm", "multi_return", "plane_residual")
             if r in ctx.artifacts
         }
         overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
@@ -359,6 +364,8 @@ class SegmentStage:
                 func=segment_merge,
                 kwargs={
                     "tiles": [str(ctx.out_dir / f) for f in feet.values()],
+                    "cores": [t.core_bounds(grid) for t in tiles],
+                    "windows": [t.padded_bounds(grid) for t in tiles],
                     "crs_wkt": grid.crs,
                     "out_path": str(ctx.out_dir / OUTPUT),
                     "min_area_m2": stage.min_area_m2,
@@ -398,6 +405,7 @@ class SegmentStage:
             for name, layer, on in (
                 ("ndvi", "nir", stage.ndvi_max is not None),
                 ("split-pulse", "multi_return", stage.multi_return_max is not None),
+                ("planar-roof", "plane_residual", stage.planar_seed_max_m is not None),
             )
             if on and layer in rasters
         ]

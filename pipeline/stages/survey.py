@@ -53,6 +53,9 @@ class Survey:
             if "dtm" not in self.rasters:
                 layers.append("dtm_interpolated")
             layers += ["classes", "multi_return"]
+            # the planar-roof test's threshold is lidar ranging noise: lidar clouds only
+            if pc.has_pulses:
+                layers.append("plane_residual")
         return layers
 
     def input_files(self) -> list[tuple[str, Path]]:
