@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import geopandas as gpd
 import numpy as np
 import pytest
 import rasterio
@@ -224,12 +225,28 @@ def test_delft_workflow_ndsm_under_bgt_footprints(shared_data: Path, tmp_path: P
     assert (medians > 2.0).mean() >= 0.95
 
 
+def _segment_cloud(
+    root: Path, cloud: str, segment: dict, name: str
+) -> tuple[gpd.GeoDataFrame, dict[str, str]]:
+    """Ingest, tile and segment one LAZ file of ``root`` (0.5 m grid, one 60 m tile) with the
+    segment stage's parameters ``segment``: the footprints and the manifest's artifacts."""
+    wf = {
+        "inputs": {"point_clouds": [cloud]},
+        "grid": {"resolution_m": 0.5},
+        "tiling": {"tile_size_m": 60.0, "overlap_m": 4.0},
+        "stages": {"segment": segment},
+        "output": name,
+    }
+    path = root / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(wf))
+    res = run_workflow(path, RunOptions(workers=1, stages="ingest,tile,segment"))
+    return gpd.read_file(res.out_dir / res.manifest.artifacts["buildings"]), res.manifest.artifacts
+
+
 def test_split_pulse_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
     """A smooth flat-topped crown whose pulses all split passes the nDSM rule's height and
     roughness gates like a roof; the ingest's multi_return layer lets the segment stage drop
     it (and only it): without the gate it comes out as a second building."""
-    import geopandas as gpd
-
     root = tmp_path / "s"
     root.mkdir()
     pts = synthetic_points(
@@ -239,24 +256,11 @@ def test_split_pulse_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
     )
     write_las(root / "trees.laz", pts, crs="EPSG:2154")
 
-    def run(segment: dict, name: str) -> gpd.GeoDataFrame:
-        wf = {
-            "inputs": {"point_clouds": ["trees.laz"]},
-            "grid": {"resolution_m": 0.5},
-            "tiling": {"tile_size_m": 60.0, "overlap_m": 4.0},
-            "stages": {"segment": segment},
-            "output": name,
-        }
-        path = root / f"{name}.yaml"
-        path.write_text(yaml.safe_dump(wf))
-        res = run_workflow(path, RunOptions(workers=1, stages="ingest,tile,segment"))
-        return gpd.read_file(res.out_dir / res.manifest.artifacts["buildings"])
-
-    kept = run({}, "gated")
+    kept, _ = _segment_cloud(root, "trees.laz", {}, "gated")
     assert len(kept) == 1
     c = kept.geometry.iloc[0].centroid
     assert abs(c.x - 1018.0) < 1.0 and abs(c.y - 2017.0) < 1.0  # the building
-    assert len(run({"multi_return_max": None}, "ungated")) == 2
+    assert len(_segment_cloud(root, "trees.laz", {"multi_return_max": None}, "ungated")[0]) == 2
 
 
 def test_planar_roof_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
@@ -264,8 +268,6 @@ def test_planar_roof_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
     the ingest's plane_residual layer lets the segment stage drop it (and only it): without
     the planar-roof test it comes out as a second building. A photogrammetric cloud (no pulse
     returned twice) gets no plane_residual layer, so the test cannot remove its roofs."""
-    import geopandas as gpd
-
     root = tmp_path / "s"
     root.mkdir()
     scene = {"buildings": ((12.0, 12.0, 24.0, 22.0, 6.0),), "rgb": False}
@@ -274,25 +276,12 @@ def test_planar_roof_layer_reaches_the_segment_stage(tmp_path: Path) -> None:
     write_las(root / "lidar.laz", synthetic_points(**scene, **crown, **lidar), crs="EPSG:2154")
     write_las(root / "photo.laz", synthetic_points(**scene), crs="EPSG:2154")
 
-    def run(cloud: str, segment: dict, name: str) -> tuple[gpd.GeoDataFrame, dict[str, str]]:
-        wf = {
-            "inputs": {"point_clouds": [cloud]},
-            "grid": {"resolution_m": 0.5},
-            "tiling": {"tile_size_m": 60.0, "overlap_m": 4.0},
-            "stages": {"segment": segment},
-            "output": name,
-        }
-        path = root / f"{name}.yaml"
-        path.write_text(yaml.safe_dump(wf))
-        res = run_workflow(path, RunOptions(workers=1, stages="ingest,tile,segment"))
-        gdf = gpd.read_file(res.out_dir / res.manifest.artifacts["buildings"])
-        return gdf, res.manifest.artifacts
-
-    kept, artifacts = run("lidar.laz", {}, "gated")
+    kept, artifacts = _segment_cloud(root, "lidar.laz", {}, "gated")
     assert "plane_residual" in artifacts
     assert len(kept) == 1
     c = kept.geometry.iloc[0].centroid
     assert abs(c.x - 1018.0) < 1.0 and abs(c.y - 2017.0) < 1.0  # the building
-    assert len(run("lidar.laz", {"planar_seed_max_m": None}, "ungated")[0]) == 2
-    photo, artifacts = run("photo.laz", {}, "photo")
+    ungated = _segment_cloud(root, "lidar.laz", {"planar_seed_max_m": None}, "ungated")
+    assert len(ungated[0]) == 2
+    photo, artifacts = _segment_cloud(root, "photo.laz", {}, "photo")
     assert "plane_residual" not in artifacts and len(photo) == 1
