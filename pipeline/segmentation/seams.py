@@ -6,9 +6,10 @@ a few pixels, and a block longer than the margin is cut off at the edge of a win
 :func:`resolve_seams` stitches the outlines along the cores: inside a tile's core only that
 tile's outlines count (its window holds the core with the whole margin around it, so it sees
 that part of every building with the most context), and the pieces of one building in
-neighbouring cores are joined across the seam. A footprint's centroid, not the tiling, decides
-nothing here, so a block of any length comes out once and whole, and L- or U-shaped buildings
-whose ``point_on_surface`` jumps between arms (sample seed 502) are no special case.
+neighbouring cores are joined across the seam. No footprint is "owned" by the tile holding its
+centroid or representative point, so a block of any length comes out once and whole, and L-
+or U-shaped buildings whose ``point_on_surface`` jumps between arms (sample seed 502) are no
+special case.
 
 All geometry in the working CRS (metres).
 """
@@ -54,13 +55,16 @@ def in_core(points: np.ndarray, core_bounds: BBox) -> np.ndarray:
     return (x >= left) & (x < right) & (y > bottom) & (y <= top)
 
 
+POLYGONAL = [shapely.GeometryType.POLYGON, shapely.GeometryType.MULTIPOLYGON]
+
+
 def _polygonal(geoms: np.ndarray) -> np.ndarray:
     """The polygonal part of each geometry (clipping along a shared edge can add lines)."""
     out = geoms.copy()
     mixed = shapely.get_type_id(out) == shapely.GeometryType.GEOMETRYCOLLECTION
     for k in np.flatnonzero(mixed):
         parts = shapely.get_parts(out[k])
-        polys = parts[np.isin(shapely.get_type_id(parts), [3, 6])]
+        polys = parts[np.isin(shapely.get_type_id(parts), POLYGONAL)]
         out[k] = shapely.union_all(polys, grid_size=STITCH_GRID_M) if len(polys) else None
     return out
 
