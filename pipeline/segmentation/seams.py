@@ -150,37 +150,35 @@ def resolve_seams(
     src = np.concatenate([np.flatnonzero(has_piece), m[ok]])
     parts = np.concatenate([piece[has_piece], fill[ok]])
 
-    # 4. unite each group's pieces
+    # 4. unite each group's pieces; most groups are one untouched outline, kept exactly
     g_of = group[src]
     order = np.argsort(g_of, kind="stable")
     src, parts, g_of = src[order], parts[order], g_of[order]
     starts = np.flatnonzero(np.r_[True, g_of[1:] != g_of[:-1]])
     ends = np.r_[starts[1:], len(g_of)]
-    conf = allf["confidence"].to_numpy(float) if "confidence" in allf else None
+    has_conf = "confidence" in allf
+    conf = allf["confidence"].to_numpy(float) if has_conf else np.zeros(len(allf))
     part_area = shapely.area(parts)
-    rows: list[int] = []
-    out_geoms: list[object] = []
-    out_conf: list[float] = []
-    for s, e in zip(starts, ends, strict=True):
-        if e - s == 1 and not cut[src[s]]:
-            united = parts[s]  # one untouched outline: kept exactly
-        else:
-            united = shapely.union_all(parts[s:e], grid_size=STITCH_GRID_M)
-        lead = src[s + int(np.argmax(part_area[s:e]))]
+    whole = (ends - starts == 1) & ~cut[src[starts]]
+    rows = [int(r) for r in src[starts[whole]]]
+    out_geoms = list(parts[starts[whole]])
+    out_conf = list(conf[src[starts[whole]]])
+    for s, e in zip(starts[~whole], ends[~whole], strict=True):
         w = part_area[s:e]
-        for poly in shapely.get_parts(united):
-            if poly.geom_type != "Polygon" or poly.area < min_area_m2:
-                continue
-            rows.append(int(lead))
-            out_geoms.append(poly)
-            if conf is not None:
-                out_conf.append(float(np.average(conf[src[s:e]], weights=w)))
+        lead = int(src[s + int(np.argmax(w))])
+        polys = shapely.get_parts(shapely.union_all(parts[s:e], grid_size=STITCH_GRID_M))
+        keep = (shapely.get_type_id(polys) == shapely.GeometryType.POLYGON) & (
+            shapely.area(polys) >= min_area_m2
+        )
+        rows += [lead] * int(keep.sum())
+        out_geoms += list(polys[keep])
+        out_conf += [float(np.average(conf[src[s:e]], weights=w))] * int(keep.sum())
     out = allf.iloc[rows].reset_index(drop=True)
     out = gpd.GeoDataFrame(out, geometry=out_geoms, crs=crs)
     if rows:
         g = out.geometry.to_numpy()
         out["id"] = building_ids(list(g))  # ties between tiles' outlines settled once, here
         out["area_m2"] = shapely.area(g).round(2)
-        if conf is not None:
+        if has_conf:
             out["confidence"] = np.round(np.asarray(out_conf), 4)
     return out
