@@ -127,10 +127,12 @@ def test_nan_below_six_points_or_collinear() -> None:
 
 
 def _scene(tmp_path: Path) -> tuple[Path, WorkingGrid]:
-    """60 m: one box roof (6 m) and a dense crown (rough top 0.3 m, single returns)."""
+    """60 m: one box roof (6 m), a dense crown (rough top 0.3 m, single returns) and a small
+    leaf-off tree in a corner (split pulses: a lidar cloud, which gets the layer)."""
     pts = synthetic_points(
         buildings=((8.0, 8.0, 24.0, 22.0, 6.0),),
         dense_crowns=((34.0, 30.0, 50.0, 46.0, 9.0),),
+        canopies=((52.0, 52.0, 57.0, 57.0, 5.0),),
         rgb=False,
     )
     path = write_las(tmp_path / "scene.laz", pts, crs="EPSG:2154")

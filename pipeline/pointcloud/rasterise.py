@@ -67,7 +67,7 @@ class PointCloudRasters:
         returns of the cell's 3 x 3 neighbourhood
         (:func:`~pipeline.pointcloud.planarity.plane_residual`, same point selection); NaN
         with fewer than 6 such points. A few cm inside roof facets, tens of cm in tree crowns.
-        None when not computed.
+        None when not computed: for clouds without split pulses (photogrammetry).
     """
 
     dsm: np.ndarray
@@ -178,7 +178,8 @@ def rasterise_records(
         point_count=np.minimum(count, np.iinfo(np.uint16).max).astype(np.uint16),
         ground_source=source,
         multi_return_share=multi_return_share(records, shape, returns="first"),
-        plane_residual=plane_residual(records, shape, resolution_m),
+        # lidar only: the planar-roof test's threshold is ranging noise (survey.layers alike)
+        plane_residual=plane_residual(records, shape, resolution_m) if survey.has_pulses else None,
     )
 
 
