@@ -224,24 +224,17 @@ def _report(
                 print(json.dumps(row))
 
 
-def main(argv: list[str]) -> int:
-    root = (
-        Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parents[2] / "shared" / "data"
-    )
-    mtp_files = sorted((root / "montpellier").glob("*.laz"))
-    survey = scan_point_clouds(mtp_files, crs_override=None)
-    grid = WorkingGrid.from_bounds(survey.crs, survey.bounds, 0.5, origin_m=(0.25, 0.25))
-    mtp = _rasterise(mtp_files, grid)
-    c0 = round((MTP_TILE_ORIGIN[0] - grid.transform.c) / 0.5)
-    r0 = round((grid.transform.f - MTP_TILE_ORIGIN[1]) / 0.5)
-    # Windowed layers are computed on the whole extent, then cropped: no artificial tile edge.
-    tile = _crop(mtp, r0, c0, 101, 101)
-    _check_ingest("montpellier_77055_627760", tile, Path("/tmp/mtp/rasters"))
-    _report("montpellier_6tiles", mtp, (3, 4, 5))
-    _report("montpellier_77055_627760", mtp, (3, 4, 5), (r0, c0, 101, 101))
-
+def site_grids(root: Path, gsd_m: float = 0.5) -> dict[str, Any]:
+    """The probes' two sites: Montpellier's six LAZ tiles on IGN's grid (cells centred on
+    multiples of ``gsd_m``) with the (row, col) of tile 77055_627760's corner in it, and
+    Delft's two files on the grid of the ingest output /tmp/delft when present."""
     import rasterio
 
+    mtp_files = sorted((root / "montpellier").glob("*.laz"))
+    survey = scan_point_clouds(mtp_files, crs_override=None)
+    grid = WorkingGrid.from_bounds(survey.crs, survey.bounds, gsd_m, origin_m=(0.25, 0.25))
+    c0 = round((MTP_TILE_ORIGIN[0] - grid.transform.c) / gsd_m)
+    r0 = round((grid.transform.f - MTP_TILE_ORIGIN[1]) / gsd_m)
     delft_files = sorted((root / "delft").glob("*.laz"))
     ref = Path("/tmp/delft/rasters/ndsm.tif")
     dsurvey = scan_point_clouds(delft_files, crs_override=DELFT_CRS)
@@ -251,9 +244,28 @@ def main(argv: list[str]) -> int:
                 crs=dsurvey.crs, transform=s.transform, width=s.width, height=s.height
             )
     else:
-        dgrid = WorkingGrid.from_bounds(dsurvey.crs, dsurvey.bounds, 0.5)
+        dgrid = WorkingGrid.from_bounds(dsurvey.crs, dsurvey.bounds, gsd_m)
+    return {
+        "montpellier": (mtp_files, grid, (r0, c0)),
+        "delft": (delft_files, dgrid, ref.parent),
+    }
+
+
+def main(argv: list[str]) -> int:
+    root = (
+        Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parents[2] / "shared" / "data"
+    )
+    sites = site_grids(root)
+    mtp_files, grid, (r0, c0) = sites["montpellier"]
+    mtp = _rasterise(mtp_files, grid)
+    # Windowed layers are computed on the whole extent, then cropped: no artificial tile edge.
+    tile = _crop(mtp, r0, c0, 101, 101)
+    _check_ingest("montpellier_77055_627760", tile, Path("/tmp/mtp/rasters"))
+    _report("montpellier_6tiles", mtp, (3, 4, 5))
+    _report("montpellier_77055_627760", mtp, (3, 4, 5), (r0, c0, 101, 101))
+    delft_files, dgrid, ingest_dir = sites["delft"]
     delft = _rasterise(delft_files, dgrid, DELFT_CRS)
-    _check_ingest("delft", delft, ref.parent)
+    _check_ingest("delft", delft, ingest_dir)
     _report("delft", delft, (1,))
     return 0
 

@@ -54,8 +54,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rasterio
-from multireturn_probe import DELFT_CRS, MTP_TILE_ORIGIN, TALL_M, _pcts, _prf, windowed_median
+from multireturn_probe import DELFT_CRS, TALL_M, _pcts, _prf, site_grids, windowed_median
 from rasterio.windows import Window
 from scipy import ndimage
 
@@ -223,25 +222,12 @@ def main(argv: list[str]) -> int:
     root = (
         Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parents[2] / "shared" / "data"
     )
-    mtp_files = sorted((root / "montpellier").glob("*.laz"))
-    survey = scan_point_clouds(mtp_files, crs_override=None)
-    grid = WorkingGrid.from_bounds(survey.crs, survey.bounds, GSD_M, origin_m=(0.25, 0.25))
+    sites = site_grids(root, GSD_M)
+    mtp_files, grid, (r0, c0) = sites["montpellier"]
     mtp = _rasterise("montpellier_6tiles", mtp_files, grid)
-    c0 = round((MTP_TILE_ORIGIN[0] - grid.transform.c) / GSD_M)
-    r0 = round((grid.transform.f - MTP_TILE_ORIGIN[1]) / GSD_M)
     _report("montpellier_6tiles", mtp, (3, 4, 5))
     _report("montpellier_77055_627760", mtp, (3, 4, 5), (r0, c0, 101, 101))
-
-    delft_files = sorted((root / "delft").glob("*.laz"))
-    ref = Path("/tmp/delft/rasters/ndsm.tif")
-    dsurvey = scan_point_clouds(delft_files, crs_override=DELFT_CRS)
-    if ref.exists():
-        with rasterio.open(ref) as s:
-            dgrid = WorkingGrid(
-                crs=dsurvey.crs, transform=s.transform, width=s.width, height=s.height
-            )
-    else:
-        dgrid = WorkingGrid.from_bounds(dsurvey.crs, dsurvey.bounds, GSD_M)
+    delft_files, dgrid, _ = sites["delft"]
     delft = _rasterise("delft", delft_files, dgrid, DELFT_CRS)
     _report("delft", delft, (1,))
     return 0
