@@ -10,7 +10,7 @@ from pipeline.segmentation.cleanup import (
     label_instances,
     merge_building_parts,
     merge_same_material,
-    pitched_parts,
+    roof_forms,
     split_on_colour_edges,
     touching_pairs,
 )
@@ -150,7 +150,7 @@ def test_a_gable_never_remerges_with_a_flat_block_of_its_colour() -> None:
     mask = nd > 2.0
     lab = label_instances(mask, GSD, interior=mask, ndsm=nd, step_m=0.5)
     assert _n(lab) >= 2
-    assert pitched_parts(lab, nd, GSD, 0.25)[[lab[28, 20], lab[20, 70]]].tolist() == [0, 1]
+    assert roof_forms(lab, nd, GSD, 0.25)[0][[lab[28, 20], lab[20, 70]]].tolist() == [0, 1]
     assert _n(merge_building_parts(lab, layers, SegmentParams(merge_pitch_slope=None))) == 1
     out = merge_building_parts(lab, layers, SegmentParams(), gsd_m=GSD)
     assert out[28, 20] != out[20, 70]

@@ -7,7 +7,8 @@ mask minus the model's edge class (``interior``) and minus nDSM steps (``split_s
 mask pixel then joins the seed that reaches it first by 3x3 growth inside the mask. The step
 split also cuts multi-level roofs at their level changes, so touching parts of one roof
 material (same sunlit chromaticity, :func:`merge_same_material`) merge again, unless one is
-pitched and the other flat (:func:`pitched_parts`: one roof, one form). With imagery,
+pitched and the other flat, or both flat but tilted differently (a shed against a flat level;
+:func:`roof_forms`: one roof, one form). With imagery,
 instances are first cut along roof-colour edges too (:func:`split_on_colour_edges`: a terraced
 neighbour of another material at the same height).
 """
@@ -244,6 +245,8 @@ def merge_same_material(
     rgb: np.ndarray,
     chroma_max: float,
     pitched: np.ndarray | None = None,
+    tilt: np.ndarray | None = None,
+    tilt_max: float | None = None,
 ) -> np.ndarray:
     """Merge touching instances whose roofs have the same chromaticity.
 
@@ -254,9 +257,15 @@ def merge_same_material(
     chromaticities differ by less than ``chroma_max`` (Euclidean, 0..1 units; 0.02 chosen on
     validation seeds 1902-1903) are one building. ``rgb`` is (3, H, W), 0-255, NaN = nodata.
 
-    ``pitched``: optional (n,) per label from :func:`pitched_parts`; a pitched part never
+    ``pitched``: optional (n,) per label, the form from :func:`roof_forms`; a pitched part never
     merges with a flat one (one roof, one form: a flat block against a gable is another
     building), unknown (-1) merges with either.
+
+    ``tilt``, ``tilt_max``: optional (n, 2) tilts from :func:`roof_forms` (needs ``pitched``)
+    and a length, m/m; two flat (not pitched) parts merge only when their tilts differ by less
+    than ``tilt_max``: a shed (one plane of 6-15 degrees) against a flat level is another
+    building, the levels of one multi-level building are parallel. The terrain slope under
+    both parts (in the nDSM) cancels in the difference.
     """
     if int(labels.max()) < 2:
         return labels
@@ -268,6 +277,10 @@ def merge_same_material(
     same = np.linalg.norm(f[a] - f[b], axis=1) < chroma_max
     if pitched is not None:
         same &= (pitched[a] == pitched[b]) | (pitched[a] < 0) | (pitched[b] < 0)
+        if tilt is not None and tilt_max is not None:
+            flat = (pitched[a] == 0) & (pitched[b] == 0)
+            # NaN tilt (no interior) compares False: never splits a pair
+            same &= ~(flat & (np.linalg.norm(tilt[a] - tilt[b], axis=1) >= tilt_max))
     return merge_pairs(labels, pairs[same])
 
 
@@ -290,14 +303,21 @@ def _label_quantile(
     return out
 
 
-def pitched_parts(
-    labels: np.ndarray, ndsm: np.ndarray, gsd_m: float, slope_min: float
-) -> np.ndarray:
-    """(n,) int per label: 1 pitched, 0 flat, -1 unknown (too small to tell).
+def roof_forms(
+    labels: np.ndarray, ndsm: np.ndarray, gsd_m: float, slope_min: float, *, tilt: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Per label: its form, an int (1 pitched, 0 flat, -1 unknown: too small to tell), and its
+    tilt, a (n, 2) float vector (None unless ``tilt``).
 
     A part is pitched when at least three quarters of its interior (2 px in from its outline,
     away from the blur of steps and walls) slope by ``slope_min`` (m/m) or more: the lower
     quartile of the slope, so a tree crown or rooftop unit over a flat part stays flat.
+
+    The tilt is the per-axis median of the nDSM gradient (x east, y down the rows; m/m) over
+    the part's interior (2 px in from its outline): one tilted plane (a shed) has its downslope
+    vector there, a flat part ~0 plus the slope of the terrain under it (the nDSM is the DSM
+    minus the DTM), as the signed gradients of noise, rooftop units and step blur cancel in
+    the median. NaN for labels without interior pixels.
     """
     z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)
     gy, gx = np.gradient(z, gsd_m)
@@ -306,11 +326,15 @@ def pitched_parts(
     k = np.ones((5, 5), np.uint8)
     interior = (cv2.dilate(lab_f, k) == cv2.erode(lab_f, k)) & (labels > 0)
     inner = np.where(interior, labels, 0)
-    q25 = _label_quantile(inner, slope, 0.25, n=int(labels.max()) + 1)
+    n = int(labels.max()) + 1
+    q25 = _label_quantile(inner, slope, 0.25, n=n)
     counts = np.bincount(inner.ravel(), minlength=q25.size)
-    out = np.where(q25 >= slope_min, 1, 0)
-    out[(counts < 20) | ~np.isfinite(q25)] = -1
-    return out
+    form = np.where(q25 >= slope_min, 1, 0)
+    form[(counts < 20) | ~np.isfinite(q25)] = -1
+    if not tilt:
+        return form, None
+    med = [_label_quantile(inner, g, 0.5, n=n) for g in (gx, gy)]
+    return form, np.stack(med, 1)
 
 
 def chroma_edges(rgb: np.ndarray, chroma_step: float, min_brightness: float = 90.0) -> np.ndarray:
@@ -426,10 +450,10 @@ def merge_building_parts(
     material (needs red, green, blue).
 
     ``split_chroma_step`` (:func:`split_on_colour_edges`, needs ``gsd_m``: metres per pixel of
-    ``labels``) first, then ``merge_chroma_max`` with ``merge_pitch_slope``
-    (:func:`merge_same_material`, :func:`pitched_parts`; needs ``layers["ndsm"]`` and
-    ``gsd_m``), then ``merge_colour_max`` (:func:`merge_similar_neighbours`); without imagery
-    the labels are returned unchanged.
+    ``labels``) first, then ``merge_chroma_max`` with ``merge_pitch_slope`` and
+    ``merge_tilt_max`` (:func:`merge_same_material`, :func:`roof_forms`; need
+    ``layers["ndsm"]`` and ``gsd_m``), then ``merge_colour_max``
+    (:func:`merge_similar_neighbours`); without imagery the labels are returned unchanged.
     """
     if not all(c in layers for c in ("red", "green", "blue")):
         return labels
@@ -439,10 +463,18 @@ def merge_building_parts(
             labels, rgb, gsd_m, params.split_chroma_step, params.min_area_m2
         )
     if params.merge_chroma_max is not None:
-        pitched = None
+        pitched = tilt = None
         if params.merge_pitch_slope is not None and gsd_m is not None and "ndsm" in layers:
-            pitched = pitched_parts(labels, layers["ndsm"], gsd_m, params.merge_pitch_slope)
-        labels = merge_same_material(labels, rgb, params.merge_chroma_max, pitched)
+            pitched, tilt = roof_forms(
+                labels,
+                layers["ndsm"],
+                gsd_m,
+                params.merge_pitch_slope,
+                tilt=params.merge_tilt_max is not None,
+            )
+        labels = merge_same_material(
+            labels, rgb, params.merge_chroma_max, pitched, tilt, params.merge_tilt_max
+        )
     if params.merge_colour_max is not None:
         labels = merge_similar_neighbours(labels, rgb, params.merge_colour_max)
     return labels

@@ -112,6 +112,13 @@ class SegmentParams(BaseModel):
         description="Re-merge by material only parts of one roof form: pitched (lower "
         "quartile of the interior nDSM slope >= this, m/m) or flat; None = any form.",
     )
+    merge_tilt_max: float | None = Field(
+        0.1,
+        description="With merge_pitch_slope: two flat (not pitched) parts re-merge only if "
+        "their tilts (per-axis medians of the interior nDSM gradient, m/m) differ by less "
+        "than this: a shed against a flat level is another building (0.1 chosen on "
+        "validation seeds 501-505); None = off.",
+    )
     split_chroma_step: float | None = Field(
         0.05,
         description="With imagery, also cut instances where the roof chromaticity (3x3 range, "
