@@ -2,8 +2,10 @@
 
 Modes:
 
-- ``speed``: N synthetic detections against N synthetic records in one run (default 100 000);
-  prints seconds per step and the peak RSS.
+- ``speed``: N synthetic detections against ~N synthetic records (default 100 000): median
+  seconds and peak RSS of the whole cross-check, of its overlap step, and of the same overlap
+  step with ``geopandas.overlay`` (what a user would otherwise write), each run in its own
+  process, variants alternating.
 - ``accuracy``: samples from ``pipeline.sample.generate_sample`` for the given seeds, with the
   TRUTH footprints (and truth heights) as detections, scored against
   ``truth/discrepancies.json`` (precision/recall per kind, drift error).
@@ -16,7 +18,7 @@ Modes:
 - ``realdata``: records vs crude nDSM blobs on Alexandria (the pipeline's own detections:
   run ``twin run workflows/alexandria.yaml``).
 
-Usage: ``python bench/crosscheck.py speed [--n 100000]``,
+Usage: ``python bench/crosscheck.py speed [--n 100000] [--repeat 3]``,
 ``python bench/crosscheck.py accuracy [--seeds 101-110] [--shift 1.2,-0.7]``,
 ``python bench/crosscheck.py pipeline --seeds 301-305 --shift 1.2,-0.7 [--work /tmp/xc]``,
 ``python bench/crosscheck.py realdata [--data ../shared/data]``.
@@ -26,7 +28,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
+import os
 import resource
+import statistics
 import sys
 import tempfile
 import time
@@ -38,7 +43,7 @@ import shapely
 
 from pipeline.crosscheck import CrosscheckParams, RecordsMapping, crosscheck, read_records
 from pipeline.crosscheck.coverage import coverage_from_raster
-from pipeline.crosscheck.matching import translate_each
+from pipeline.crosscheck.matching import overlaps, translate_each
 from pipeline.crosscheck.records import RecordSet
 
 CRS = "EPSG:32633"
@@ -113,17 +118,71 @@ def synthetic(n: int, seed: int = 0, shift=(1.2, -0.7)) -> tuple[gpd.GeoDataFram
     return dets, RecordSet(frame=recs, summary=None)  # type: ignore[arg-type]
 
 
-def speed(n: int) -> None:
-    t0 = time.perf_counter()
+def _overlay_overlaps(dets: gpd.GeoDataFrame, recs: gpd.GeoDataFrame) -> dict[str, float]:
+    """What a user would otherwise write: ``geopandas.overlay`` intersections, then the areas
+    and IoU per pair (the many-to-many step of the matching, nothing after it)."""
+    a = dets[["geometry"]].assign(det=np.arange(len(dets)), a_det=dets.area)
+    b = recs[["geometry"]].assign(rec=np.arange(len(recs)), a_rec=recs.area)
+    inter = gpd.overlay(a, b, how="intersection", keep_geom_type=True)
+    area = inter.area.to_numpy()
+    keep = area > 0
+    iou = area / (inter["a_det"].to_numpy() + inter["a_rec"].to_numpy() - area)
+    return {
+        "pairs": int(keep.sum()),
+        "area": float(area[keep].sum()),
+        "iou": float(iou[keep].sum()),
+    }
+
+
+def _speed_variant(variant: str, n: int) -> dict[str, float]:
+    """One timed run of ``variant`` (in its own process, so that its peak RSS is its own)."""
     dets, records = synthetic(n)
-    t1 = time.perf_counter()
-    coverage = shapely.box(*dets.total_bounds).buffer(50.0)
-    res = crosscheck(dets, records, coverage=coverage)
-    t2 = time.perf_counter()
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"detections {len(dets)}, records {len(records.frame)}")
-    print(f"generate {t1 - t0:.1f} s; crosscheck {t2 - t1:.1f} s; peak RSS {peak_mb:.0f} MB")
-    print(res.report.summary_line())
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.perf_counter()
+    if variant == "crosscheck":
+        coverage = shapely.box(*dets.total_bounds).buffer(50.0)
+        res = crosscheck(dets, records, coverage=coverage)
+        out: dict[str, float] = {"summary": res.report.summary_line()}  # type: ignore[dict-item]
+    elif variant == "overlaps":
+        ov = overlaps(dets.geometry.to_numpy(), records.frame.geometry.to_numpy())
+        out = {"pairs": len(ov.det), "area": float(ov.inter_m2.sum()), "iou": float(ov.iou.sum())}
+    else:
+        out = _overlay_overlaps(dets, records.frame)
+    out["seconds"] = time.perf_counter() - t0
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    out["rss_after_generate_mb"] = rss0
+    out["records"] = len(records.frame)
+    return out
+
+
+def speed(n: int, repeat: int, variants: list[str]) -> None:
+    """Median seconds and peak RSS per variant, each run in a fresh forked process.
+
+    ``crosscheck``: the whole stage computation (matching, drift, classes, heights);
+    ``overlaps``: its many-to-many overlap step (STRtree + vectorised intersections);
+    ``overlay``: the same step with ``geopandas.overlay`` (the alternative).
+    """
+    ctx = mp.get_context("fork")
+    results: dict[str, list[dict[str, float]]] = {v: [] for v in variants}
+    for _ in range(repeat):  # variants alternate, so drift of the machine hits all alike
+        for v in variants:
+            with ctx.Pool(1) as pool:
+                results[v].append(pool.apply(_speed_variant, (v, n)))
+    print(f"detections {n}, records {results[variants[0]][0]['records']}, load {os.getloadavg()}")
+    for v, runs in results.items():
+        secs = [r["seconds"] for r in runs]
+        every = ", ".join(f"{s:.2f}" for s in secs)
+        line = (
+            f"{v}: median {statistics.median(secs):.2f} s (all {every});"
+            f" peak RSS {max(r['peak_rss_mb'] for r in runs):.0f} MB"
+            f" ({max(r['rss_after_generate_mb'] for r in runs):.0f} MB after generating)"
+        )
+        if "pairs" in runs[0]:
+            r = runs[0]
+            line += f"; pairs {r['pairs']}, intersection {r['area']:.1f} m2, sum IoU {r['iou']:.3f}"
+        print(line)
+        if "summary" in runs[0]:
+            print(f"  {runs[0]['summary']}")
 
 
 def _parse_seeds(text: str) -> list[int]:
@@ -395,6 +454,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="mode", required=True)
     sp = sub.add_parser("speed")
     sp.add_argument("--n", type=int, default=100_000)
+    sp.add_argument("--repeat", type=int, default=3)
+    sp.add_argument("--variants", default="crosscheck,overlaps,overlay")
     ac = sub.add_parser("accuracy")
     ac.add_argument("--seeds", default="101-110")
     ac.add_argument("--shift", default="1.2,-0.7")
@@ -421,7 +482,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
     if args.mode == "speed":
-        speed(args.n)
+        speed(args.n, args.repeat, args.variants.split(","))
     elif args.mode == "accuracy":
         e, n = (float(v) for v in args.shift.split(","))
         accuracy(_parse_seeds(args.seeds), (e, n), args.extent_m, args.noise, args.ndsm)

@@ -22,8 +22,10 @@ Variants: ``fp32`` / ``int8`` (bundled U-Net, fused, large clipped windows), ``f
 256 px windows batched 8, worker processes: isolates the window effect), ``legacy`` (card
 windows, one process with 2 onnxruntime threads: the stage's old set-up), ``stage-io`` (the
 stage's own ``segment_tile`` task: COG window reads, GeoJSON + uint8 probability GeoTIFF and
-overview-pyramid writes, then its merge and probability-COG tasks in the main process, serially
-as in the stage; ``stage-io-int8`` the same with the int8 model). Only the ``stage-io``
+overview-pyramid writes, then its merge and probability-COG tasks, side by side on the two
+workers after the tiles as the stage's scheduler runs them (until 2026-12-20 the bench ran them
+one after the other in the main process, ~0.05 s more); ``stage-io-int8`` the same with the
+int8 model). Only the ``stage-io``
 variants include I/O. They read the survey as working COGs written by the ingest stage's own
 mosaic task (``--inputs cog``, codec ``--compression``, default the ingest stage's default;
 cached beside the survey, keyed by codec, predictors and block size) or the sample's tiled
@@ -165,36 +167,42 @@ def _stage_tile(i: int, model: str) -> dict[str, Any]:
     }
 
 
-def _stage_merge(n_tiles: int) -> dict[str, float]:
-    """The stage's merge and probability-COG tasks (main process), wall seconds."""
+def _stage_final(task: str, n_tiles: int) -> dict[str, float]:
+    """One of the stage's two last tasks, wall seconds: ``merge`` (stitch the tiles'
+    footprints) or ``probability_cog`` (assemble the probability COG). The stage yields them
+    together, so they run side by side on two workers (``_run`` does the same)."""
     from pipeline.grid import window_tuple
     from pipeline.stages.segment import probability_cog, pyramid_windows, segment_merge
 
     out, tiles, levels = _SURVEY["stage_dir"], _SURVEY["tiles"], _SURVEY["stage_levels"]
     grid = _SURVEY["grid"]
     t0 = time.perf_counter()
-    segment_merge(
-        tiles=[str(out / f"{i}.geojson") for i in range(n_tiles)],
-        cores=[t.core_bounds(grid) for t in tiles[:n_tiles]],
-        windows=[t.padded_bounds(grid) for t in tiles[:n_tiles]],
-        crs_wkt=_SURVEY["crs"],
-        out_path=str(out / "buildings.gpkg"),
-    )
-    t1 = time.perf_counter()
-    probability_cog(
-        chunks=[(str(out / f"{i}.tif"), window_tuple(tiles[i].core)) for i in range(n_tiles)],
-        grid=_SURVEY["grid"].to_dict(),
-        out_path=str(out / "building_probability.tif"),
-        overview_chunks=[
-            [
-                (str(out / f"{i}.ovr{k + 1}.tif"), pyramid_windows(window_tuple(t.core), levels)[k])
-                for i, t in enumerate(tiles[:n_tiles])
+    if task == "merge":
+        segment_merge(
+            tiles=[str(out / f"{i}.geojson") for i in range(n_tiles)],
+            cores=[t.core_bounds(grid) for t in tiles[:n_tiles]],
+            windows=[t.padded_bounds(grid) for t in tiles[:n_tiles]],
+            crs_wkt=_SURVEY["crs"],
+            out_path=str(out / "buildings.gpkg"),
+        )
+    else:
+        probability_cog(
+            chunks=[(str(out / f"{i}.tif"), window_tuple(tiles[i].core)) for i in range(n_tiles)],
+            grid=_SURVEY["grid"].to_dict(),
+            out_path=str(out / "building_probability.tif"),
+            overview_chunks=[
+                [
+                    (
+                        str(out / f"{i}.ovr{k + 1}.tif"),
+                        pyramid_windows(window_tuple(t.core), levels)[k],
+                    )
+                    for i, t in enumerate(tiles[:n_tiles])
+                ]
+                for k in range(levels)
             ]
-            for k in range(levels)
-        ]
-        or None,
-    )
-    return {"merge": t1 - t0, "probability_cog": time.perf_counter() - t1}
+            or None,
+        )
+    return {task: time.perf_counter() - t0}
 
 
 def _run(pool: Any, variant: str, n_tiles: int) -> tuple[float, list[dict[str, Any]]]:
@@ -202,7 +210,13 @@ def _run(pool: Any, variant: str, n_tiles: int) -> tuple[float, list[dict[str, A
     jobs = [(i, variant) for i in range(n_tiles)]
     res = pool.map(_tile, jobs, chunksize=1) if pool is not None else [_tile(j) for j in jobs]
     if variant.startswith("stage-io"):
-        res.append({"profile": _stage_merge(n_tiles), "cpu_s": 0.0, "buildings": 0})
+        finals = ("merge", "probability_cog")
+        if pool is not None:  # side by side, as the stage's scheduler runs them
+            jobs = [pool.apply_async(_stage_final, (k, n_tiles)) for k in finals]
+            prof = {k: v for j in jobs for k, v in j.get().items()}
+        else:
+            prof = {k: v for f in finals for k, v in _stage_final(f, n_tiles).items()}
+        res.append({"profile": prof, "cpu_s": 0.0, "buildings": 0})
         res[-1].update(rss_mb=0.0, rss0_mb=0.0)
     return time.perf_counter() - t0, res
 
@@ -345,7 +359,16 @@ def main() -> None:
         choices=("deflate", "zstd", "lzw"),
         help="codec of the working COGs (default: the ingest stage's default)",
     )
+    ap.add_argument(
+        "--model",
+        default=None,
+        help="run the variants of the bundled fp32 model with this model (name or .onnx path)",
+    )
     a = ap.parse_args()
+    if a.model:  # workers fork after this, so they see the substitution
+        for k, v in VARIANTS.items():
+            if v[0] == "building-rgbn-unet8":
+                VARIANTS[k] = (a.model, *v[1:])
 
     folder = a.cache / f"seed{a.seed}_{a.extent_m:g}m"
     if not (folder / "dsm.tif").exists():

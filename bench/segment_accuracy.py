@@ -4,6 +4,7 @@
     python bench/segment_accuracy.py real --mtp /tmp/mtp --delft /tmp/delft
     python bench/segment_accuracy.py synthetic --lidar --model building-ndsm-unet8 --modes fused
     python bench/segment_accuracy.py real --lidar-models building-ndsm-unet8
+    python bench/segment_accuracy.py real --explain   # what lies under each missed truth
     python bench/segment_accuracy.py ndvi   # Montpellier: pixel IoU by the NDVI gate's centre
 
 ``synthetic``: 400 m x 400 m at 0.1 m samples of seeds never used in training (training uses
@@ -125,6 +126,36 @@ def _diagnose(  # noqa: ANN001
     }
 
 
+def _explain_missed(  # noqa: ANN001
+    gdf, truth, r: dict, t, prob: np.ndarray, mmu_m2: float
+) -> list[dict]:
+    """What lies under each truth object >= ``mmu_m2`` that predictions cover less than half:
+    its area, nDSM quantiles, share of roof-plane seed cells (plane residual <= 5 cm, lidar
+    only) and mean fused probability (working grid)."""
+    preds = shapely.union_all(gdf.geometry.values) if len(gdf) else shapely.Polygon()
+    rows = []
+    for g in truth.geometry.values:
+        if g.area < mmu_m2 or shapely.area(shapely.intersection(g, preds)) >= 0.5 * g.area:
+            continue
+        cells = rasterize([(g, 1)], out_shape=r["ndsm"].shape, transform=t).astype(bool)
+        h = r["ndsm"][cells]
+        h = h[np.isfinite(h) & (h > -9000)]
+        row = {
+            "area_m2": round(g.area, 1),
+            "centroid": [round(v, 1) for v in shapely.get_coordinates(g.centroid)[0]],
+            "ndsm_p10_p50_p90_m": np.round(np.percentile(h, [10, 50, 90]), 2).tolist()
+            if h.size
+            else None,
+            "mean_probability": round(float(np.nanmean(prob[cells])), 2),
+        }
+        if "plane_residual" in r:
+            res = r["plane_residual"][cells]
+            res = res[np.isfinite(res) & (res > -9000)]
+            row["plane_seed_share"] = round(float((res <= 0.05).mean()), 2) if res.size else None
+        rows.append(row)
+    return rows
+
+
 def real(a: argparse.Namespace) -> list[dict]:
     rows = []
     cases = []
@@ -150,11 +181,13 @@ def real(a: argparse.Namespace) -> list[dict]:
             lidar = mode == "rule" or model != a.model
             rr = r if not lidar else {k: v for k, v in r.items() if k not in ("ortho", "nir")}
             params = SegmentParams(fusion=mode, **extra)
-            gdf, _ = segment_arrays(rr, t, crs, card=card, session=session, params=params)
+            gdf, prob = segment_arrays(rr, t, crs, card=card, session=session, params=params)
             tag = f"{name} {card.source} {mode}" + "".join(f" {k}={v}" for k, v in extra.items())
             rep = evaluate(gdf, tg, truth_mask=(tmask, tt), valid=valid)
             rows.append(_row(rep, f"{tag} vs class-6"))
             rows[-1].update(_diagnose(gdf, tg, tmask, tt, valid, classes, params.min_area_m2))
+            if a.explain and not extra:
+                rows[-1]["missed_mmu"] = _explain_missed(gdf, tg, r, t, prob, params.min_area_m2)
             print(json.dumps(rows[-1]), flush=True)
             if vector_truth is not None:
                 truth = gpd.read_file(vector_truth)
@@ -218,6 +251,11 @@ def main() -> None:
     ap.add_argument("--lidar", action="store_true", help="synthetic: drop the imagery")
     ap.add_argument(
         "--lidar-models", default="", help="real: also these nDSM-only models (comma list)"
+    )
+    ap.add_argument(
+        "--explain",
+        action="store_true",
+        help="real: describe each missed truth object above the mapping unit",
     )
     ap.add_argument("--cache", type=Path, default=Path("/tmp/twin-bench-segment/test"))
     ap.add_argument("--mtp", type=Path, default=Path("/tmp/mtp"))

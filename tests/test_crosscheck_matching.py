@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
+import shapely.affinity
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -30,6 +31,34 @@ def test_overlaps_ratios_both_ways() -> None:
     assert ov.det_ratio[0] == pytest.approx(0.5) and ov.rec_ratio[0] == pytest.approx(0.5)
     empty = overlaps(det, np.array([], dtype=object))
     assert len(empty) == 0
+
+
+def test_overlaps_agree_with_geopandas_overlay() -> None:
+    """Many-to-many pairs and intersection areas equal geopandas.overlay's (an independent
+    implementation) on rotated, overlapping footprints; edge-touching pairs excluded by both."""
+    gpd = pytest.importorskip("geopandas")
+    rng = np.random.default_rng(7)
+    n = 400
+    cx, cy = rng.uniform(0, 300, (2, n))
+    det = np.array(
+        [
+            shapely.affinity.rotate(box(x, y, *rng.uniform(4, 15, 2)), a)
+            for x, y, a in zip(cx, cy, rng.uniform(0, 90, n), strict=True)
+        ]
+    )
+    rec = translate_each(det, rng.normal(0, 3, n), rng.normal(0, 3, n))
+    # a detection and a record that only touch along an edge
+    det = np.concatenate([det, [box(1000, 0, 5, 5)]])
+    rec = np.concatenate([rec, [box(1005, 0, 5, 5)]])
+    ov = overlaps(det, rec)
+    a = gpd.GeoDataFrame({"det": np.arange(len(det))}, geometry=list(det))
+    b = gpd.GeoDataFrame({"rec": np.arange(len(rec))}, geometry=list(rec))
+    inter = gpd.overlay(a, b, how="intersection", keep_geom_type=True)
+    inter = inter[inter.area > 0].sort_values(["det", "rec"])
+    assert len(ov) > n  # neighbours overlap too, not only each record's own detection
+    assert ov.det.tolist() == inter["det"].tolist()
+    assert ov.rec.tolist() == inter["rec"].tolist()
+    np.testing.assert_allclose(ov.inter_m2, inter.area.to_numpy(), rtol=1e-9, atol=1e-9)
 
 
 def test_translate_each_and_mutual_best() -> None:
