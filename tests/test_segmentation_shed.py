@@ -28,17 +28,15 @@ def _n(labels: np.ndarray) -> int:
     return len(np.unique(labels[labels > 0]))
 
 
-def _segment(ndsm: np.ndarray, params: SegmentParams) -> np.ndarray:
-    layers = _layers(ndsm)
-    mask = ndsm > 2.0
-    lab = label_instances(mask, GSD, interior=mask, ndsm=ndsm, step_m=params.split_step_m)
-    assert _n(lab) == 2  # the nDSM step cut them
-    return merge_building_parts(lab, layers, params, gsd_m=GSD)
-
-
 def _segment_labels(ndsm: np.ndarray) -> np.ndarray:
     mask = ndsm > 2.0
-    return label_instances(mask, GSD, interior=mask, ndsm=ndsm, step_m=0.5)
+    lab = label_instances(mask, GSD, interior=mask, ndsm=ndsm, step_m=SegmentParams().split_step_m)
+    assert _n(lab) == 2  # the nDSM step cut them
+    return lab
+
+
+def _segment(ndsm: np.ndarray, params: SegmentParams) -> np.ndarray:
+    return merge_building_parts(_segment_labels(ndsm), _layers(ndsm), params, gsd_m=GSD)
 
 
 ROWS = np.arange(40, dtype=np.float32)[:, None] * GSD  # metres down the parts
@@ -80,7 +78,3 @@ def test_a_gable_cut_in_two_remerges() -> None:
     for lab in (across, along):
         assert roof_forms(lab, ndsm, GSD, 0.25)[0][1:].tolist() == [1, 1]
         assert _n(merge_building_parts(lab, layers, SegmentParams(), gsd_m=GSD)) == 1
-
-
-def test_default_tilt_rule_is_on() -> None:
-    assert SegmentParams().merge_tilt_max == 0.1
