@@ -247,6 +247,7 @@ def merge_same_material(
     pitched: np.ndarray | None = None,
     tilt: np.ndarray | None = None,
     tilt_max: float | None = None,
+    shadow: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
 ) -> np.ndarray:
     """Merge touching instances whose roofs have the same chromaticity.
 
@@ -266,6 +267,14 @@ def merge_same_material(
     than ``tilt_max``: a shed (one plane of 6-15 degrees) against a flat level is another
     building, the levels of one multi-level building are parallel. The terrain slope under
     both parts (in the nDSM) cancels in the difference.
+
+    ``shadow``: optional ``(tint, bright, z, ratio_max)`` (needs ``pitched``): ``tint`` the
+    (2,) log-chromaticity shift of deep shadow in this survey (:func:`shadow_tint`), ``bright``
+    and ``z`` (n,) per label (90th percentile brightness, mean nDSM height, m). Of two flat
+    parts, the darker one lies in the cast shadow of the other when its ``bright`` is less than
+    ``ratio_max`` times the other's and it is lower: the lower level of a multi-level building
+    behind a higher one, lit by the sky only. Its chromaticity is compared after removing the
+    shadow's tint (the smaller of the two distances counts).
     """
     if int(labels.max()) < 2:
         return labels
@@ -274,7 +283,19 @@ def merge_same_material(
         return labels
     f = _sunlit_chroma(labels, rgb)
     a, b = pairs[:, 0], pairs[:, 1]
-    same = np.linalg.norm(f[a] - f[b], axis=1) < chroma_max
+    dist = np.linalg.norm(f[a] - f[b], axis=1)
+    if shadow is not None and pitched is not None:
+        tint, bright, z, ratio_max = shadow
+        a_dark = bright[a] < bright[b]
+        lo, hi = np.where(a_dark, a, b), np.where(a_dark, b, a)
+        cast = (pitched[lo] == 0) & (pitched[hi] == 0)
+        cast &= (bright[lo] < ratio_max * bright[hi]) & (z[lo] < z[hi])
+        if cast.any():
+            lit = f[lo[cast]] * np.exp(-np.array([tint[0], 0.0, tint[1]]))
+            lit /= np.maximum(lit.sum(1, keepdims=True), 1e-9)
+            d_lit = np.linalg.norm(lit - f[hi[cast]], axis=1)
+            dist[cast] = np.minimum(dist[cast], d_lit)
+    same = dist < chroma_max
     if pitched is not None:
         same &= (pitched[a] == pitched[b]) | (pitched[a] < 0) | (pitched[b] < 0)
         if tilt is not None and tilt_max is not None:
@@ -440,6 +461,56 @@ def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     return np.stack([np.bincount(flat[lit], weights=c, minlength=n) / n_lit for c in chroma], 1)
 
 
+SHADOW_BAND = (0.2, 0.42)  # deep-shadow pixels: brightness / the part's 90th percentile
+SHADOW_MIN_PX = 30  # per part, in the shadow band and in the sunlit set (>= 0.8)
+SHADOW_MIN_PARTS = 3  # flat parts with both, for a tint estimate
+
+
+def shadow_tint(
+    labels: np.ndarray, rgb: np.ndarray, pitched: np.ndarray
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """The survey's cast-shadow tint, estimated from its flat roof parts, and per label the
+    90th percentile of the brightness ``r + g + b`` (n,).
+
+    A flat part's interior pixels (2 px in from its outline) at least 0.8 of its 90th
+    percentile brightness are sunlit; those at ``SHADOW_BAND`` of it are in deep cast shadow
+    (a chimney, tree, parapet or higher level shading the roof). Lambert shading is the same
+    over a flat part, so the shadowed pixels differ from the sunlit ones by the sky's colour
+    only: the tint is the median over the flat parts with ``SHADOW_MIN_PX`` pixels in both
+    sets of the difference of their mean log-chromaticities ``(ln r/g, ln b/g)``, a (2,)
+    vector, or None with fewer than ``SHADOW_MIN_PARTS`` such parts. A per-channel gain (the
+    sky's colour) is a shift in log-chromaticity whatever the roof material. Band and counts
+    chosen on validation seeds 501-505, where the per-part estimate matches the shift between
+    sunlit and shadowed levels of one building.
+    """
+    n = int(labels.max()) + 1
+    img = np.nan_to_num(np.asarray(rgb, np.float32), nan=0.0)
+    bright = img.sum(0)
+    b90 = _label_quantile(labels, bright, 0.9, fill=0.0, n=n)
+    if int((pitched[:n] == 0).sum()) < SHADOW_MIN_PARTS:
+        return None, b90
+    lab_f = labels.astype(np.float32)
+    k = np.ones((5, 5), np.uint8)
+    interior = (cv2.dilate(lab_f, k) == cv2.erode(lab_f, k)) & (labels > 0)
+    idx = np.flatnonzero(interior)
+    flat = labels.ravel()[idx]
+    px = img.reshape(3, -1)[:, idx]
+    rel = bright.ravel()[idx] / np.maximum(b90[flat], 1e-6)
+    g = np.maximum(px[1], 1.0)
+    lr, lb = np.log(np.maximum(px[0], 1.0) / g), np.log(np.maximum(px[2], 1.0) / g)
+    means = []
+    for sel in ((rel > SHADOW_BAND[0]) & (rel < SHADOW_BAND[1]), rel >= 0.8):
+        c = np.bincount(flat[sel], minlength=n)
+        m = [np.bincount(flat[sel], weights=v[sel], minlength=n) for v in (lr, lb)]
+        m = [v / np.maximum(c, 1) for v in m]
+        means.append((c, np.stack(m, 1)))
+    (c_dark, m_dark), (c_lit, m_lit) = means
+    use = (pitched[:n] == 0) & (c_dark >= SHADOW_MIN_PX) & (c_lit >= SHADOW_MIN_PX)
+    if int(use.sum()) < SHADOW_MIN_PARTS:
+        return None, b90
+    return np.median(m_dark[use] - m_lit[use], axis=0), b90
+
+
 def merge_building_parts(
     labels: np.ndarray,
     layers: dict[str, np.ndarray],
@@ -450,9 +521,10 @@ def merge_building_parts(
     material (needs red, green, blue).
 
     ``split_chroma_step`` (:func:`split_on_colour_edges`, needs ``gsd_m``: metres per pixel of
-    ``labels``) first, then ``merge_chroma_max`` with ``merge_pitch_slope`` and
-    ``merge_tilt_max`` (:func:`merge_same_material`, :func:`roof_forms`; need
-    ``layers["ndsm"]`` and ``gsd_m``), then ``merge_colour_max``
+    ``labels``) first, then ``merge_chroma_max`` with ``merge_pitch_slope``,
+    ``merge_tilt_max`` and ``merge_shadow_ratio`` (:func:`merge_same_material`,
+    :func:`roof_forms`, :func:`shadow_tint`; need ``layers["ndsm"]`` and ``gsd_m``), then
+    ``merge_colour_max``
     (:func:`merge_similar_neighbours`); without imagery the labels are returned unchanged.
     """
     if not all(c in layers for c in ("red", "green", "blue")):
@@ -472,8 +544,17 @@ def merge_building_parts(
                 params.merge_pitch_slope,
                 tilt=params.merge_tilt_max is not None,
             )
+        shadow = None
+        if params.merge_shadow_ratio is not None and pitched is not None:
+            tint, b90 = shadow_tint(labels, rgb, pitched)
+            if tint is not None:
+                z = np.nan_to_num(np.asarray(layers["ndsm"], np.float32), nan=0.0).ravel()
+                flat = labels.ravel()
+                count = np.maximum(np.bincount(flat, minlength=b90.size), 1)
+                z_mean = np.bincount(flat, weights=z, minlength=b90.size) / count
+                shadow = (tint, b90, z_mean, params.merge_shadow_ratio)
         labels = merge_same_material(
-            labels, rgb, params.merge_chroma_max, pitched, tilt, params.merge_tilt_max
+            labels, rgb, params.merge_chroma_max, pitched, tilt, params.merge_tilt_max, shadow
         )
     if params.merge_colour_max is not None:
         labels = merge_similar_neighbours(labels, rgb, params.merge_colour_max)

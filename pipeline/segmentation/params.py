@@ -119,6 +119,14 @@ class SegmentParams(BaseModel):
         "than this: a shed against a flat level is another building (0.1 chosen on "
         "validation seeds 501-505); None = off.",
     )
+    merge_shadow_ratio: float | None = Field(
+        0.55,
+        description="With merge_pitch_slope: of two touching flat parts, the darker one lies in "
+        "the other's cast shadow when its 90th-percentile brightness is below this share "
+        "(0..1) of the other's and its mean nDSM height is lower; its chromaticity is then "
+        "compared after removing the survey's shadow tint (estimated from shadowed and sunlit "
+        "pixels of its flat roofs; 0.55 chosen on validation seeds 501-505); None = off.",
+    )
     split_chroma_step: float | None = Field(
         0.05,
         description="With imagery, also cut instances where the roof chromaticity (3x3 range, "
