@@ -324,6 +324,14 @@ def _label_quantile(
     return out
 
 
+def part_interior(labels: np.ndarray) -> np.ndarray:
+    """bool: pixels 2 px or more inside their instance's outline (no other label, background
+    included, within the 5x5 neighbourhood), away from the blur of walls and steps."""
+    lab_f = labels.astype(np.float32)
+    k = np.ones((5, 5), np.uint8)
+    return (cv2.dilate(lab_f, k) == cv2.erode(lab_f, k)) & (labels > 0)
+
+
 def roof_forms(
     labels: np.ndarray, ndsm: np.ndarray, gsd_m: float, slope_min: float, *, tilt: bool = True
 ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -343,9 +351,7 @@ def roof_forms(
     z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)
     gy, gx = np.gradient(z, gsd_m)
     slope = np.hypot(gx, gy)
-    lab_f = labels.astype(np.float32)
-    k = np.ones((5, 5), np.uint8)
-    interior = (cv2.dilate(lab_f, k) == cv2.erode(lab_f, k)) & (labels > 0)
+    interior = part_interior(labels)
     inner = np.where(interior, labels, 0)
     n = int(labels.max()) + 1
     q25 = _label_quantile(inner, slope, 0.25, n=n)
@@ -489,9 +495,7 @@ def shadow_tint(
     b90 = _label_quantile(labels, bright, 0.9, fill=0.0, n=n)
     if int((pitched[:n] == 0).sum()) < SHADOW_MIN_PARTS:
         return None, b90
-    lab_f = labels.astype(np.float32)
-    k = np.ones((5, 5), np.uint8)
-    interior = (cv2.dilate(lab_f, k) == cv2.erode(lab_f, k)) & (labels > 0)
+    interior = part_interior(labels)
     idx = np.flatnonzero(interior)
     flat = labels.ravel()[idx]
     px = img.reshape(3, -1)[:, idx]
