@@ -36,9 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.pointcloud.binning import FLAG_WITHHELD
-from pipeline.pointcloud.cells import cell_index
 from pipeline.pointcloud.params import NOISE_CLASSES
+from pipeline.pointcloud.returns import counted_points
 
 #: Fewest points a window needs for a plane residual (3 parameters + 3 degrees of freedom).
 MIN_POINTS = 6
@@ -103,14 +102,10 @@ def cell_moments(
     """Per-cell moment sums of the first/only returns of spill ``records`` of one window.
 
     Points counted: inside the window, not withheld, class not in ``exclude_classes`` (noise
-    7 and 18), ``return_number <= 1`` (0, malformed, counts as first) — as
-    :func:`~pipeline.pointcloud.returns.multi_return_counts` with ``returns="first"``.
+    7 and 18), ``return_number <= 1`` (0, malformed, counts as first):
+    :func:`~pipeline.pointcloud.returns.counted_points` with ``returns="first"``.
     """
-    idx, keep = cell_index(records, shape)
-    keep &= (np.asarray(records["flags"]) & FLAG_WITHHELD) == 0
-    if len(exclude_classes):
-        keep &= ~np.isin(records["classification"], np.asarray(exclude_classes))
-    keep &= np.asarray(records["return_number"]) <= 1
+    idx, keep = counted_points(records, shape, returns="first", exclude_classes=exclude_classes)
     idx = idx[keep]
     size = shape[0] * shape[1]
     coords = {

@@ -20,6 +20,28 @@ from pipeline.pointcloud.params import NOISE_CLASSES
 ReturnsMode = Literal["first", "all"]
 
 
+def counted_points(
+    records: np.ndarray,
+    shape: tuple[int, int],
+    *,
+    returns: ReturnsMode = "first",
+    exclude_classes: Sequence[int] = NOISE_CLASSES,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flat cell index of spill ``records`` in a window of ``shape`` and the mask of the points
+    the lidar cues count: inside the window, not withheld, class not in ``exclude_classes``,
+    and with ``returns="first"`` first (or only) returns only (return number 0, malformed or
+    photogrammetric, counts as first)."""
+    idx, keep = cell_index(records, shape)
+    keep &= (np.asarray(records["flags"]) & FLAG_WITHHELD) == 0
+    if len(exclude_classes):
+        keep &= ~np.isin(records["classification"], np.asarray(exclude_classes))
+    if returns == "first":
+        keep &= np.asarray(records["return_number"]) <= 1
+    elif returns != "all":
+        raise ValueError(f"returns must be 'first' or 'all', not {returns!r}")
+    return idx, keep
+
+
 def multi_return_counts(
     records: np.ndarray,
     shape: tuple[int, int],
@@ -48,14 +70,7 @@ def multi_return_counts(
     multi, total:
         int64 arrays of ``shape``: points with ``number_of_returns > 1``, and all points.
     """
-    idx, keep = cell_index(records, shape)
-    keep &= (np.asarray(records["flags"]) & FLAG_WITHHELD) == 0
-    if len(exclude_classes):
-        keep &= ~np.isin(records["classification"], np.asarray(exclude_classes))
-    if returns == "first":
-        keep &= np.asarray(records["return_number"]) <= 1
-    elif returns != "all":
-        raise ValueError(f"returns must be 'first' or 'all', not {returns!r}")
+    idx, keep = counted_points(records, shape, returns=returns, exclude_classes=exclude_classes)
     n = shape[0] * shape[1]
     idx = idx[keep]
     split = np.asarray(records["number_of_returns"])[keep] > 1
