@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import sys
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -123,6 +124,54 @@ def _prf(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     }
 
 
+@dataclass(frozen=True)
+class SiteLabels:
+    """The probes' labels on a (cropped) site: tall cells, class-6 cells, tall vegetation
+    cells, tall class-6 blobs with their sizes, those of >= 10 m2 (40 cells), and the 1 m edge
+    band of class 6."""
+
+    tall: np.ndarray
+    building: np.ndarray
+    veg: np.ndarray
+    blobs: np.ndarray
+    blob_cells: np.ndarray
+    big: np.ndarray
+    edge: np.ndarray
+
+    def gate_scores(self, pred: np.ndarray) -> dict[str, Any]:
+        """Cell P/R/F1 of ``pred`` against class 6, and what a gate ``pred`` costs."""
+        row: dict[str, Any] = _prf(pred, self.building)
+        veg = self.veg
+        row["veg_tall_removed"] = round(int((veg & ~pred).sum()) / max(int(veg.sum()), 1), 4)
+        lost = self.tall & self.building & ~pred
+        edge_share = float(self.edge[lost].mean()) if lost.any() else 0.0
+        row["bld_removed_in_1m_edge"] = round(edge_share, 3)
+        kept = np.bincount(self.blobs[pred & self.building], minlength=len(self.blob_cells))
+        row["buildings_ge10m2_mostly_removed"] = int(
+            np.sum(self.big & (kept < 0.5 * self.blob_cells))
+        )
+        return row
+
+
+def site_labels(ndsm: np.ndarray, classes: np.ndarray, veg_classes: tuple[int, ...]) -> SiteLabels:
+    """:class:`SiteLabels` of a site's nDSM (m) and lidar classes."""
+    tall = np.nan_to_num(ndsm, nan=-1.0) >= TALL_M
+    building = classes == 6
+    blobs, n_blobs = ndimage.label(tall & building)
+    blob_cells = np.bincount(blobs.ravel(), minlength=n_blobs + 1)
+    big = blob_cells >= 40  # 10 m2
+    big[0] = False
+    return SiteLabels(
+        tall=tall,
+        building=building,
+        veg=tall & np.isin(classes, veg_classes),
+        blobs=blobs,
+        blob_cells=blob_cells,
+        big=big,
+        edge=building & (ndimage.distance_transform_edt(building) <= 2),
+    )
+
+
 def _rasterise(
     files: list[Path], grid: WorkingGrid, crs: str | None = None
 ) -> dict[str, np.ndarray]:
@@ -183,19 +232,13 @@ def _report(
     def crop(a: np.ndarray) -> np.ndarray:
         return a[r0 : r0 + h, c0 : c0 + w]
 
-    ndsm, classes = crop(layers["ndsm"]), crop(layers["classes"])
-    tall = np.nan_to_num(ndsm, nan=-1.0) >= TALL_M
-    building = classes == 6
-    veg = tall & np.isin(classes, veg_classes)
-    # Footprint-level view: tall class-6 blobs of >= 10 m2 (40 cells), and the 1 m edge band.
-    blobs, n_blobs = ndimage.label(tall & building)
-    blob_cells = np.bincount(blobs.ravel(), minlength=n_blobs + 1)
-    big = blob_cells >= 40
-    big[0] = False
-    edge = building & (ndimage.distance_transform_edt(building) <= 2)
+    lab = site_labels(crop(layers["ndsm"]), crop(layers["classes"]), veg_classes)
+    tall, building, veg = lab.tall, lab.building, lab.veg
     pulses = crop(layers["total_first"])[tall]
     head = {"site": site, "kind": "gate", "gate": "none", **_prf(tall, building)}
-    head.update(buildings_ge10m2=int(big.sum()), pulses_per_tall_cell_p50=float(np.median(pulses)))
+    head.update(
+        buildings_ge10m2=int(lab.big.sum()), pulses_per_tall_cell_p50=float(np.median(pulses))
+    )
     print(json.dumps(head))
     for mode in ("first", "all"):
         for kind in WINDOWS:
@@ -209,18 +252,7 @@ def _report(
                 # NaN share (no pulse in the window): no evidence, the cell is kept.
                 pred = tall & ~(np.nan_to_num(share, nan=0.0) > t)
                 row = {"site": site, "kind": "gate", "returns": mode, "window": kind}
-                row.update(threshold=t, **_prf(pred, building))
-                row["veg_tall_removed"] = round(
-                    int((veg & ~pred).sum()) / max(int(veg.sum()), 1), 4
-                )
-                lost = tall & building & ~pred
-                row["bld_removed_in_1m_edge"] = (
-                    round(float(edge[lost].mean()), 3) if lost.any() else 0.0
-                )
-                kept = np.bincount(blobs[pred & building], minlength=n_blobs + 1)
-                row["buildings_ge10m2_mostly_removed"] = int(
-                    np.sum(big & (kept < 0.5 * blob_cells))
-                )
+                row.update(threshold=t, **lab.gate_scores(pred))
                 print(json.dumps(row))
 
 

@@ -54,7 +54,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from multireturn_probe import DELFT_CRS, TALL_M, _pcts, _prf, site_grids, windowed_median
+from multireturn_probe import DELFT_CRS, _pcts, site_grids, site_labels, windowed_median
 from rasterio.windows import Window
 from scipy import ndimage
 
@@ -147,32 +147,20 @@ def _report(
     """Print dist and gate rows; windows use the whole layers, then ``box`` (r0, c0, h, w)."""
     r0, c0, h, w = box if box is not None else (0, 0, *layers["ndsm"].shape)
     lay = {key: v[r0 : r0 + h, c0 : c0 + w] for key, v in layers.items()}
-    tall = np.nan_to_num(lay["ndsm"], nan=-1.0) >= TALL_M
-    building = lay["classes"] == 6
-    veg = tall & np.isin(lay["classes"], veg_classes)
+    lab = site_labels(lay["ndsm"], lay["classes"], veg_classes)
+    tall, building, veg = lab.tall, lab.building, lab.veg
     mr_keep = ~(np.nan_to_num(lay["mr_share_median5"], nan=0.0) > MR_MAX)
     rough_keep = ~(lay["rough"] > ROUGH_MAX_M)
     veg_dense = veg & mr_keep
-    blobs, n_blobs = ndimage.label(tall & building)
-    blob_cells = np.bincount(blobs.ravel(), minlength=n_blobs + 1)
-    big = blob_cells >= 40  # 10 m2
-    big[0] = False
-    edge = building & (ndimage.distance_transform_edt(building) <= 2)
 
     def gate_row(pred: np.ndarray, **head: Any) -> dict[str, Any]:
-        row = {"site": site, "kind": "gate", **head, **_prf(pred, building)}
-        row["veg_tall_removed"] = round(int((veg & ~pred).sum()) / max(int(veg.sum()), 1), 4)
-        lost = tall & building & ~pred
-        row["bld_removed_in_1m_edge"] = round(float(edge[lost].mean()), 3) if lost.any() else 0.0
-        kept = np.bincount(blobs[pred & building], minlength=n_blobs + 1)
-        row["buildings_ge10m2_mostly_removed"] = int(np.sum(big & (kept < 0.5 * blob_cells)))
-        return row
+        return {"site": site, "kind": "gate", **head, **lab.gate_scores(pred)}
 
     base = {"none": tall, "mr": tall & mr_keep, "mr+rough": tall & mr_keep & rough_keep}
     for combo, pred in base.items():
         row = gate_row(pred, combo=combo, layer="none")
         if combo == "none":
-            row.update(buildings_ge10m2=int(big.sum()), veg_tall=int(veg.sum()))
+            row.update(buildings_ge10m2=int(lab.big.sum()), veg_tall=int(veg.sum()))
             row["veg_tall_mr_kept"] = int(veg_dense.sum())
         print(json.dumps(row))
     # Object level: drop whole candidate components with too few planar cells (seeds).
