@@ -333,7 +333,13 @@ def part_interior(labels: np.ndarray) -> np.ndarray:
 
 
 def roof_forms(
-    labels: np.ndarray, ndsm: np.ndarray, gsd_m: float, slope_min: float, *, tilt: bool = True
+    labels: np.ndarray,
+    ndsm: np.ndarray,
+    gsd_m: float,
+    slope_min: float,
+    *,
+    tilt: bool = True,
+    interior: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Per label: its form, an int (1 pitched, 0 flat, -1 unknown: too small to tell), and its
     tilt, a (n, 2) float vector (None unless ``tilt``).
@@ -346,12 +352,14 @@ def roof_forms(
     the part's interior (2 px in from its outline): one tilted plane (a shed) has its downslope
     vector there, a flat part ~0 plus the slope of the terrain under it (the nDSM is the DSM
     minus the DTM), as the signed gradients of noise, rooftop units and step blur cancel in
-    the median. NaN for labels without interior pixels.
+    the median. NaN for labels without interior pixels. ``interior``: :func:`part_interior`
+    of ``labels`` when the caller has it.
     """
     z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)
     gy, gx = np.gradient(z, gsd_m)
     slope = np.hypot(gx, gy)
-    interior = part_interior(labels)
+    if interior is None:
+        interior = part_interior(labels)
     inner = np.where(interior, labels, 0)
     n = int(labels.max()) + 1
     q25 = _label_quantile(inner, slope, 0.25, n=n)
@@ -473,7 +481,11 @@ SHADOW_MIN_PARTS = 3  # flat parts with both, for a tint estimate
 
 
 def shadow_tint(
-    labels: np.ndarray, rgb: np.ndarray, pitched: np.ndarray
+    labels: np.ndarray,
+    rgb: np.ndarray,
+    pitched: np.ndarray,
+    *,
+    interior: np.ndarray | None = None,
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """The survey's cast-shadow tint, estimated from its flat roof parts, and per label the
     90th percentile of the brightness ``r + g + b`` (n,).
@@ -487,7 +499,8 @@ def shadow_tint(
     vector, or None with fewer than ``SHADOW_MIN_PARTS`` such parts. A per-channel gain (the
     sky's colour) is a shift in log-chromaticity whatever the roof material. Band and counts
     chosen on validation seeds 501-505, where the per-part estimate matches the shift between
-    sunlit and shadowed levels of one building.
+    sunlit and shadowed levels of one building. ``interior``: :func:`part_interior` of
+    ``labels`` when the caller has it.
     """
     n = int(labels.max()) + 1
     img = np.nan_to_num(np.asarray(rgb, np.float32), nan=0.0)
@@ -495,7 +508,8 @@ def shadow_tint(
     b90 = _label_quantile(labels, bright, 0.9, fill=0.0, n=n)
     if int((pitched[:n] == 0).sum()) < SHADOW_MIN_PARTS:
         return None, b90
-    interior = part_interior(labels)
+    if interior is None:
+        interior = part_interior(labels)
     idx = np.flatnonzero(interior)
     flat = labels.ravel()[idx]
     px = img.reshape(3, -1)[:, idx]
@@ -541,21 +555,20 @@ def merge_building_parts(
     if params.merge_chroma_max is not None:
         pitched = tilt = None
         if params.merge_pitch_slope is not None and gsd_m is not None and "ndsm" in layers:
+            interior = part_interior(labels)  # both tests read the parts' interiors
             pitched, tilt = roof_forms(
                 labels,
                 layers["ndsm"],
                 gsd_m,
                 params.merge_pitch_slope,
                 tilt=params.merge_tilt_max is not None,
+                interior=interior,
             )
         shadow = None
         if params.merge_shadow_ratio is not None and pitched is not None:
-            tint, b90 = shadow_tint(labels, rgb, pitched)
+            tint, b90 = shadow_tint(labels, rgb, pitched, interior=interior)
             if tint is not None:
-                z = np.nan_to_num(np.asarray(layers["ndsm"], np.float32), nan=0.0).ravel()
-                flat = labels.ravel()
-                count = np.maximum(np.bincount(flat, minlength=b90.size), 1)
-                z_mean = np.bincount(flat, weights=z, minlength=b90.size) / count
+                z_mean = _mean_colours(labels, np.asarray(layers["ndsm"])[None])[:, 0]
                 shadow = (tint, b90, z_mean, params.merge_shadow_ratio)
         labels = merge_same_material(
             labels, rgb, params.merge_chroma_max, pitched, tilt, params.merge_tilt_max, shadow

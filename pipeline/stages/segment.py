@@ -156,7 +156,7 @@ def segment_tile(
         ptransform,
         params=lib,
         core_bounds=core_bounds,
-        flag_owned=True,  # every footprint: resolve_seams decides
+        flag_owned=True,  # every footprint: resolve_seams stitches them
         source=card.source,
         crs=wg.crs,
     )
