@@ -150,3 +150,12 @@ class SegmentParams(BaseModel):
         15.0, ge=0.0, le=45.0, description="Edges this close to the dominant axes are snapped."
     )
     id_grid_m: float = Field(1.0, gt=0.0, description="Rounding of the point that seeds the id.")
+
+    def planar_test_on(self, *, rule: bool) -> bool:
+        """Whether the planar-roof test runs (on surveys with a ``plane_residual`` layer):
+        ``rule`` is True for the nDSM rule (a rule card or ``fusion: rule``)."""
+        return (
+            self.planar_seed_max_m is not None
+            and self.fusion != "model"
+            and (rule or self.planar_in_fused)
+        )

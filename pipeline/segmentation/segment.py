@@ -210,12 +210,7 @@ def segment_window(
         # the planar-roof test's layer goes to the model grid by nearest neighbour (no averaging
         # of residuals across a roof edge)
         residual_m = None
-        if (
-            params.planar_seed_max_m is not None
-            and "plane_residual" in rasters
-            and params.fusion != "model"
-            and (rule or params.planar_in_fused)
-        ):
+        if "plane_residual" in rasters and params.planar_test_on(rule=rule):
             residual = window_layers(rasters, ["plane_residual"])[0]["plane_residual"]
             rows_m, cols_m = m["ndsm"].shape
             residual_m = cv2.resize(residual, (cols_m, rows_m), interpolation=cv2.INTER_NEAREST)

@@ -132,7 +132,7 @@ def segment_tile(
         skip.add("nir")
     if lib.multi_return_max is None:
         skip.add("multi_return")
-    if lib.planar_seed_max_m is None:
+    if not lib.planar_test_on(rule=card.kind == "rule" or lib.fusion == "rule"):
         skip.add("plane_residual")
     wanted = set(rasters) - skip
     lap("load_model")
