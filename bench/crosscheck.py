@@ -36,6 +36,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import geopandas as gpd
 import numpy as np
@@ -134,7 +135,7 @@ def _overlay_overlaps(dets: gpd.GeoDataFrame, recs: gpd.GeoDataFrame) -> dict[st
     }
 
 
-def _speed_variant(variant: str, n: int) -> dict[str, float]:
+def _speed_variant(variant: str, n: int) -> dict[str, Any]:
     """One timed run of ``variant`` (in its own process, so that its peak RSS is its own)."""
     dets, records = synthetic(n)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -142,7 +143,7 @@ def _speed_variant(variant: str, n: int) -> dict[str, float]:
     if variant == "crosscheck":
         coverage = shapely.box(*dets.total_bounds).buffer(50.0)
         res = crosscheck(dets, records, coverage=coverage)
-        out: dict[str, float] = {"summary": res.report.summary_line()}  # type: ignore[dict-item]
+        out: dict[str, Any] = {"summary": res.report.summary_line()}
     elif variant == "overlaps":
         ov = overlaps(dets.geometry.to_numpy(), records.frame.geometry.to_numpy())
         out = {"pairs": len(ov.det), "area": float(ov.inter_m2.sum()), "iou": float(ov.iou.sum())}
@@ -163,7 +164,7 @@ def speed(n: int, repeat: int, variants: list[str]) -> None:
     ``overlay``: the same step with ``geopandas.overlay`` (the alternative).
     """
     ctx = mp.get_context("fork")
-    results: dict[str, list[dict[str, float]]] = {v: [] for v in variants}
+    results: dict[str, list[dict[str, Any]]] = {v: [] for v in variants}
     for _ in range(repeat):  # variants alternate, so drift of the machine hits all alike
         for v in variants:
             with ctx.Pool(1) as pool:
