@@ -24,8 +24,8 @@ windows, one process with 2 onnxruntime threads: the stage's old set-up), ``stag
 stage's own ``segment_tile`` task: COG window reads, GeoJSON + uint8 probability GeoTIFF and
 overview-pyramid writes, then its merge and probability-COG tasks, side by side on the two
 workers after the tiles as the stage's scheduler runs them (until 2026-12-20 the bench ran them
-one after the other in the main process, ~0.05 s more); ``stage-io-int8`` the same with the
-int8 model). Only the ``stage-io``
+one after the other in the main process: the shorter task's time more, 0.04-0.09 s);
+``stage-io-int8`` the same with the int8 model). Only the ``stage-io``
 variants include I/O. They read the survey as working COGs written by the ingest stage's own
 mosaic task (``--inputs cog``, codec ``--compression``, default the ingest stage's default;
 cached beside the survey, keyed by codec, predictors and block size) or the sample's tiled
