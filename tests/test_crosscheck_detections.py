@@ -18,6 +18,7 @@ from pipeline.crosscheck.classify import classify
 from pipeline.crosscheck.diagnose import cause_counts, diagnose
 from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.evaluate import score, truth_links
+from pipeline.crosscheck.heights import confirmed_parts
 from pipeline.crosscheck.matching import overlaps, translate_each
 from pipeline.crosscheck.zonal import part_heights
 
@@ -111,18 +112,43 @@ def test_merged_records_measured_in_their_own_part(tmp_path: Path) -> None:
     whole = crosscheck(dets, recs).records
     assert whole["status"].tolist() == ["merged", "merged"]
     assert whole["height_mismatch"].tolist() == [True, False]  # 10 vs 6.2 m
-    parts = crosscheck(dets, recs, ndsm=nd).records
-    assert parts["measured_height"].tolist() == pytest.approx([6.0, 12.0])
-    assert not parts["height_mismatch"].any()
+    parts = crosscheck(dets, recs, ndsm=nd)
+    assert parts.records["measured_height"].tolist() == pytest.approx([6.0, 12.0])
+    assert not parts.records["height_mismatch"].any()
+    # records of different heights, each measured under its own footprint: the register's
+    # two buildings, merged by the segmentation; the detection still covers both
+    assert parts.records["status"].tolist() == ["matched", "matched"]
+    assert parts.buildings["match"].tolist() == ["merged"]
+    assert parts.report.record_counts.merged == 0 and parts.report.record_counts.matched == 2
     # a register that splits one two-level building gives both parts the whole's height:
-    # the detection's reading supports them, so no mismatch either
+    # the detection's reading supports them, so no mismatch either, and they stay merged
     recs["record_height"] = [10.2, 10.2]
     split = crosscheck(dets, recs, ndsm=nd).records
     assert split["measured_height"].tolist() == pytest.approx([10.0, 10.0])
     assert not split["height_mismatch"].any()
+    assert split["status"].tolist() == ["merged", "merged"]
     # a record both readings contradict is a mismatch
     recs["record_height"] = [10.2, 3.0]
-    assert crosscheck(dets, recs, ndsm=nd).records["height_mismatch"].tolist() == [False, True]
+    wrong = crosscheck(dets, recs, ndsm=nd).records
+    assert wrong["height_mismatch"].tolist() == [False, True]
+    assert wrong["status"].tolist() == ["merged", "merged"]
+
+
+def test_confirmed_parts_needs_every_record_to_agree_and_differ() -> None:
+    # detection 0: records 0-1 (6 and 12 m, parts agree); detection 1: records 2-4, of which
+    # 3 and 4 carry one height (a split building beside a house); detection 2: records 5-6,
+    # record 6 without a height; detection 3: records 7-8, record 8's part 3 m off
+    link_det = np.array([0, 0, 1, 1, 1, 2, 2, 3, 3])
+    link_rec = np.arange(9)
+    rec_h = np.array([6.0, 12.0, 5.0, 15.0, 15.0, 6.0, np.nan, 6.0, 12.0])
+    part_h = np.array([6.3, 11.5, 5.0, 15.0, 15.2, 6.0, 12.0, 6.0, 15.0])
+    tol = np.maximum(1.5, 0.1 * np.nan_to_num(rec_h))
+    ok = confirmed_parts(link_det, link_rec, part_h, rec_h, tol, 4)
+    assert ok.tolist() == [True, True] + [False] * 7
+    # heights 1.5 m apart are within tolerance of each other: not confirmed
+    rec_h[:2] = [6.0, 7.5]
+    part_h[:2] = [6.0, 7.5]
+    assert not confirmed_parts(link_det, link_rec, part_h, rec_h, tol, 4).any()
 
 
 def test_score_and_diagnose_with_own_detections(tmp_path: Path) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import geopandas as gpd
@@ -17,6 +17,7 @@ from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.heights import (
     closest_supported,
     compare_heights,
+    confirmed_parts,
     height_tolerance,
     level_range,
     weighted_mean_by,
@@ -188,6 +189,15 @@ def crosscheck(
     # --- heights ----------------------------------------------------------------------
     n_det, n_rec = len(det_geoms), len(rec_geoms)
     rec_tol = height_tolerance(rec_height, levels, from_levels, params)
+    part_h = confirmed = None
+    if ndsm is not None:
+        part_h = _merged_part_heights(cls, det_geoms, rec_work, ndsm, params)
+        group = cls.rec_class[cls.link_rec] == "merged"
+        confirmed = confirmed_parts(
+            cls.link_det[group], cls.link_rec[group], part_h, rec_height, rec_tol, n_det
+        )
+        # the register's separate buildings, merged by the segmentation: records confirmed
+        cls = replace(cls, rec_class=np.where(confirmed, "matched", cls.rec_class))
     dp, rp = cls.det_partner, cls.rec_partner
     det_rec_h = _take(rec_height, dp, np.nan)
     merged = cls.det_class == "merged"
@@ -220,8 +230,9 @@ def crosscheck(
         # a split record is compared with its detections' area-weighted height
         w_m = weighted_mean_by(cls.link_rec, det_height[cls.link_det], cls.link_inter_m2, n_rec)
         measured = np.where(split, w_m, measured)
-    if ndsm is not None:
-        measured = _part_measured(measured, rec_height, cls, det_geoms, rec_work, ndsm, params)
+    if part_h is not None:
+        measured = _part_measured(measured, rec_height, cls, part_h)
+        measured[confirmed] = part_h[confirmed]
     rec_delta, rec_mismatch = compare_heights(measured, rec_height, rec_tol)
 
     # --- outputs ----------------------------------------------------------------------
@@ -283,41 +294,50 @@ def crosscheck(
     return CrosscheckResult(buildings=buildings, records=out_records, report=report)
 
 
-def _part_measured(
-    measured: np.ndarray,
-    rec_height: np.ndarray,
+def _merged_part_heights(
     cls: Classification,
     det_geoms: np.ndarray,
     rec_work: np.ndarray,
     ndsm: str | Path,
     params: CrosscheckParams,
 ) -> np.ndarray:
-    """Measured heights of merged records, read two ways: the closer to the record wins.
-
-    A detection covering several records is either one building the register splits (the
-    record should then carry the whole building's height: the detection's) or neighbours
-    the segmentation merged (then only the record's own part of the detection measures it:
-    the nDSM percentile inside it). The survey cannot always tell which, so a merged
-    record's measured height is whichever reading is closer to its record height (its part
-    when the record has none); a mismatch means that neither reading supports the record.
-
-    Split records keep the area-weighted height of their detections: each detection is a
-    building measured by the heights stage, and a record covering several buildings is
-    best described by their area-weighted height (the LoD1 convention).
-    """
-    group = cls.rec_class == "merged"
-    link = group[cls.link_rec]
+    """Per record, its height inside its own share of its merged detection (the nDSM's
+    ``part_height_percentile``, metres); NaN for records outside merged groups."""
+    out = np.full(len(rec_work), np.nan)
+    link = cls.rec_class[cls.link_rec] == "merged"
     if not link.any():
-        return measured
+        return out
     ld, lr = cls.link_det[link], cls.link_rec[link]
     order = np.argsort(lr, kind="stable")  # collections need their members grouped
     ld, lr = ld[order], lr[order]
     pieces = shapely.intersection(rec_work[lr], det_geoms[ld])
     recs, inv = np.unique(lr, return_inverse=True)
     parts = shapely.geometrycollections(pieces, indices=inv)
-    h = part_heights(parts, ndsm, params.part_height_percentile)
+    out[recs] = part_heights(parts, ndsm, params.part_height_percentile)
+    return out
+
+
+def _part_measured(
+    measured: np.ndarray, rec_height: np.ndarray, cls: Classification, part_h: np.ndarray
+) -> np.ndarray:
+    """Measured heights of merged records, read two ways: the closer to the record wins.
+
+    A detection covering several records is either one building the register splits (the
+    record should then carry the whole building's height: the detection's) or neighbours
+    the segmentation merged (then only the record's own part of the detection measures it:
+    ``part_h``, see :func:`_merged_part_heights`). Where the survey cannot tell which
+    (:func:`pipeline.crosscheck.heights.confirmed_parts` did not confirm the records), a
+    merged record's measured height is whichever reading is closer to its record height
+    (its part when the record has none); a mismatch means that neither reading supports
+    the record.
+
+    Split records keep the area-weighted height of their detections: each detection is a
+    building measured by the heights stage, and a record covering several buildings is
+    best described by their area-weighted height (the LoD1 convention).
+    """
+    recs = np.flatnonzero(cls.rec_class == "merged")
     out = measured.copy()
-    whole, rh = measured[recs], rec_height[recs]
+    h, whole, rh = part_h[recs], measured[recs], rec_height[recs]
     part_closer = np.abs(h - rh) < np.abs(whole - rh)  # False with any NaN
     use = np.isfinite(h) & (part_closer | ~np.isfinite(rh) | ~np.isfinite(whole))
     out[recs[use]] = h[use]

@@ -52,6 +52,43 @@ def weighted_mean_by(
         return np.where(den > 0, num / den, np.nan)
 
 
+def confirmed_parts(
+    link_det: np.ndarray,
+    link_rec: np.ndarray,
+    part_height: np.ndarray,
+    record_height: np.ndarray,
+    tolerance: np.ndarray,
+    n_det: int,
+) -> np.ndarray:
+    """Per record, whether the survey confirms it as its own building inside a merged detection.
+
+    ``link_det``/``link_rec``: the links of the ``merged`` groups (one detection, >= 2
+    records); ``part_height``: each record's height measured in its own part of the detection
+    (nDSM percentile), ``record_height`` and ``tolerance`` (:func:`height_tolerance`) per
+    record, metres. A group is confirmed when its records give heights that differ pairwise by
+    more than their tolerance and each record's part measures its own record's height within
+    tolerance: the register says these are buildings of different heights and the survey
+    agrees under each footprint, so the segmentation merged neighbours. A register that splits
+    one building gives its pieces one height, so its groups never qualify; any unknown height
+    leaves the group unconfirmed.
+    """
+    n_rec = len(record_height)
+    out = np.zeros(n_rec, bool)
+    if not len(link_det):
+        return out
+    rh, tol = record_height[link_rec], tolerance[link_rec]
+    with np.errstate(invalid="ignore"):
+        agree = np.abs(part_height[link_rec] - rh) <= tol  # False with any NaN
+    bad = np.bincount(link_det[~agree], minlength=n_det) > 0
+    order = np.lexsort((rh, link_det))
+    d, h, t = link_det[order], rh[order], tol[order]
+    with np.errstate(invalid="ignore"):
+        close = (d[1:] == d[:-1]) & ~(h[1:] - h[:-1] > np.maximum(t[1:], t[:-1]))
+    bad |= np.bincount(d[1:][close], minlength=n_det) > 0
+    out[link_rec[~bad[link_det]]] = True
+    return out
+
+
 #: A height within this of a roof level lies on that level (roof-plane noise), metres.
 ON_LEVEL_M = 0.5
 
