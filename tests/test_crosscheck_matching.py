@@ -104,6 +104,12 @@ def _scene(shift=(0.0, 0.0)):
     truth_d.append("changed")  # L-shaped record
     recs.append(shapely.union(box(200, y0, 4, 10), box(200, y0, 16, 3)))
     truth_r.append("changed")
+    # a 100 m2 record seen as its building (IoU 0.8) plus a 6 m2 roof piece cut off by the
+    # segmentation: the record is matched, the piece is a part of it, not a second building
+    dets += [box(240, y0, 10, 8), box(243, y0 + 8.5, 4, 1.5)]
+    truth_d += ["matched", "part"]
+    recs.append(box(240, y0, 10, 10))
+    truth_r.append("matched")
     recs = translate_each(
         np.array(recs), np.full(len(recs), shift[0]), np.full(len(recs), shift[1])
     )
@@ -122,10 +128,39 @@ def test_classify_every_class() -> None:
     merged = np.flatnonzero(truth_d == "merged")[0]
     assert cls.det_iou[merged] == pytest.approx(1.0)
     assert np.isnan(cls.det_iou[truth_d == "new"]).all()
+    # the part names its building's record, with its own IoU; the record keeps its partner
+    part = np.flatnonzero(truth_d == "part")[0]
+    rec = cls.det_partner[part]
+    assert cls.det_iou[part] == pytest.approx(0.06)
+    assert cls.rec_partner[rec] == part - 1 and cls.rec_iou[rec] == pytest.approx(0.8)
+
+
+def test_fragments_do_not_split_a_record() -> None:
+    y0 = 0.0
+    rec = np.array([box(0, y0, 10, 10)])
+    halves = [box(0, y0, 5, 8.5), box(5, y0, 5, 8.5)]
+    fragment = box(3, y0 + 9, 4, 1)  # 4 m2: 4 % of the record
+    params = CrosscheckParams()
+    # two halves (42.5 % each) split the record; the fragment inside it belongs to the split
+    dets = np.array([*halves, fragment])
+    cls = classify(dets, rec, overlaps(dets, rec), np.ones(1), params)
+    assert cls.rec_class.tolist() == ["split"]
+    assert cls.det_class.tolist() == ["split", "split", "split"]
+    # one half and the fragment: no split; the half is the record's 1:1 partner (IoU 0.425:
+    # changed), the fragment a part of it
+    dets = np.array([halves[0], fragment])
+    cls = classify(dets, rec, overlaps(dets, rec), np.ones(1), params)
+    assert cls.rec_class.tolist() == ["changed"]
+    assert cls.det_class.tolist() == ["changed", "part"]
+    # fragment_ratio 0 counts every detection inside the record
+    zero = params.model_copy(update={"fragment_ratio": 0.0})
+    cls = classify(dets, rec, overlaps(dets, rec), np.ones(1), zero)
+    assert cls.rec_class.tolist() == ["split"]
+    assert cls.det_class.tolist() == ["split", "split"]
 
 
 def test_drift_recovered_with_ci() -> None:
-    dets, recs, _, _ = _scene(shift=(1.2, -0.7))
+    dets, recs, truth_d, _ = _scene(shift=(1.2, -0.7))
     rng = np.random.default_rng(0)
     jitter = rng.normal(0, 0.1, (len(recs), 2))
     recs = translate_each(recs, jitter[:, 0], jitter[:, 1])
@@ -138,7 +173,7 @@ def test_drift_recovered_with_ci() -> None:
     # with the drift removed the scene classifies as before
     moved = translate_each(recs, np.full(len(recs), -e.east_m), np.full(len(recs), -e.north_m))
     cls = classify(dets, moved, overlaps(dets, moved), np.ones(len(recs)), CrosscheckParams())
-    assert (cls.det_class == "matched").sum() == 30
+    assert cls.det_class.tolist() == truth_d.tolist()
 
 
 def test_large_drift_found_by_iterating() -> None:

@@ -211,6 +211,8 @@ def crosscheck(
         np.maximum(params.height_tolerance_m, params.height_tolerance_ratio * det_rec_h),
         det_tol,
     )
+    # a part of a building (an annex, a rooftop structure) need not reach its record height
+    det_tol[cls.det_class == "part"] = np.inf
     # one-to-one: a multi-level roof whose LoD1.2 height lies between two levels supports
     # either level (level_range); the reading closest to the record is compared
     det_measured = np.where(

@@ -4,13 +4,17 @@ Classes (see docs/crosscheck.md):
 
 - ``merged``: a detection with >= 2 records each lying mostly (``contain_ratio``) inside it;
   those records are ``merged`` too (several records covered by one detection).
-- ``split``: a record with >= 2 detections each lying mostly inside it; those detections are
+- ``split``: a record with >= 2 detections each lying mostly inside it and each covering at
+  least ``fragment_ratio`` of it; those detections (and any smaller ones inside it) are
   ``split`` too (one record covered by several detections).
 - 1:1 pairs (mutual best IoU among what is left, over significant overlaps):
   ``matched`` (IoU >= threshold, own displacement < ``offset_min_m``), ``offset`` (own
   displacement >= ``offset_min_m``, the outlines agree once shifted by it, and the shift
   removes at least ``offset_explained_ratio`` of the disagreement 1 - IoU), or
   ``changed`` (overlapping but the outlines disagree even once shifted).
+- ``part``: a detection left over that lies mostly inside a record of a 1:1 pair (a piece
+  of that building smaller than ``fragment_ratio`` of it: an annex, a rooftop structure or a
+  segmentation fragment, not a building the register lacks).
 - ``new``: a detection left without a record; ``missing``: a record left without a
   detection and inside coverage; ``out_of_coverage``: such a record mostly outside coverage.
 
@@ -111,9 +115,13 @@ def classify(
     taken_r = np.zeros(n_rec, bool)
     taken_r[sig.rec[e_merged]] = True
 
-    # split: detections mostly inside one record, >= 2 of them (among what is left)
+    # split: detections mostly inside one record, >= 2 of them (among what is left) that are
+    # not fragments: a sliver of a roof cut off by the segmentation is no second building
+    a_det = shapely.area(detections)
+    a_rec = shapely.area(records)
     det_inside = (sig.det_ratio >= params.contain_ratio) & ~taken_d[sig.det] & ~taken_r[sig.rec]
-    split_rec = np.bincount(sig.rec[det_inside], minlength=n_rec) >= 2
+    piece = det_inside & (sig.inter_m2 >= params.fragment_ratio * a_rec[sig.rec])
+    split_rec = np.bincount(sig.rec[piece], minlength=n_rec) >= 2
     e_split = det_inside & split_rec[sig.rec]
     rec_class[split_rec] = "split"
     det_class[sig.det[e_split]] = "split"
@@ -140,6 +148,13 @@ def classify(
     det_class[one.det] = cls
     rec_class[one.rec] = cls
 
+    # parts: detections left over inside a record of a 1:1 pair (smaller than fragment_ratio
+    # of it, or it would have been split)
+    in_pair = np.zeros(n_rec, bool)
+    in_pair[one.rec] = True
+    e_part = det_inside & in_pair[sig.rec] & ~np.isin(np.arange(n_det), one.det)[sig.det]
+    det_class[sig.det[e_part]] = "part"
+
     # records left alone: judged only when mostly inside coverage
     alone = rec_class == "missing"
     rec_class[alone & (covered < params.min_coverage_ratio)] = "out_of_coverage"
@@ -152,10 +167,12 @@ def classify(
 
     det_partner = _partner_by_largest(link_det, link_rec, link_inter, n_det)
     rec_partner = _partner_by_largest(link_rec, link_det, link_inter, n_rec)
-    a_det = shapely.area(detections)
-    a_rec = shapely.area(records)
     det_iou = _group_iou(link_det, link_inter, a_rec[link_rec], a_det, n_det)
     rec_iou = _group_iou(link_rec, link_inter, a_det[link_det], a_rec, n_rec)
+    # a part names its building's record and its own IoU with it; the record keeps its 1:1
+    # partner, IoU and class (the part is not one of the links that define the classes)
+    det_partner[sig.det[e_part]] = sig.rec[e_part]
+    det_iou[sig.det[e_part]] = sig.iou[e_part]
     det_iou[det_partner < 0] = np.nan
     rec_iou[rec_partner < 0] = np.nan
 

@@ -77,6 +77,18 @@ class CrosscheckParams(BaseModel):
             "'merged' when >= 2 records each lie this much inside it."
         ),
     )
+    fragment_ratio: float = Field(
+        0.15,
+        ge=0,
+        lt=1,
+        description=(
+            "A detection inside a record covering less than this share of the record's area "
+            "does not make the record 'split' (a register merging buildings gives each a "
+            ">= 22 % share on the validation seeds; segmentation fragments <= 9 %); inside a "
+            "record matched to another detection it is a 'part' of that building. 0 counts "
+            "every detection."
+        ),
+    )
     offset_min_m: float = Field(
         0.8,
         ge=0,

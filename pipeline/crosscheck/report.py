@@ -13,12 +13,20 @@ from pipeline.io.atomic import write_bytes_atomic
 SCHEMA_VERSION = 1
 
 #: Classes of a detected building.
-DetectionClass = Literal["matched", "offset", "changed", "split", "merged", "new"]
+DetectionClass = Literal["matched", "offset", "changed", "split", "merged", "part", "new"]
 #: Classes (status) of a record.
 RecordClass = Literal[
     "matched", "offset", "changed", "split", "merged", "missing", "out_of_coverage"
 ]
-DETECTION_CLASSES: tuple[str, ...] = ("matched", "offset", "changed", "split", "merged", "new")
+DETECTION_CLASSES: tuple[str, ...] = (
+    "matched",
+    "offset",
+    "changed",
+    "split",
+    "merged",
+    "part",
+    "new",
+)
 RECORD_CLASSES: tuple[str, ...] = (
     "matched",
     "offset",
@@ -66,6 +74,7 @@ class DetectionCounts(_Model):
     changed: int = 0
     split: int = 0
     merged: int = 0
+    part: int = 0
     new: int = 0
 
 
@@ -147,7 +156,7 @@ class CrosscheckReport(_Model):
         )
         return (
             f"crosscheck: {d.matched} matched, {d.offset} offset, {d.changed} changed, "
-            f"{r.split} records split, {d.merged} detections merged, {d.new} new, "
+            f"{r.split} records split, {d.merged} detections merged, {d.part} parts, {d.new} new, "
             f"{r.missing} missing, {r.out_of_coverage} out of coverage, "
             f"{self.heights.mismatched}/{self.heights.compared} height mismatches; {drift}"
         )
