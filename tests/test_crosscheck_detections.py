@@ -134,6 +134,29 @@ def test_merged_records_measured_in_their_own_part(tmp_path: Path) -> None:
     assert wrong["status"].tolist() == ["merged", "merged"]
 
 
+def test_one_to_one_record_measured_in_its_own_part(tmp_path: Path) -> None:
+    # the segmentation joined an unrecorded 12 m shed (a third of the detection) to a
+    # recorded 6 m house: the detection's 12 m belongs to the shed, the house's part is 6 m
+    house, shed = box(0, 0, 14, 10), box(14, 0, 7, 10)
+    nd = _ndsm(tmp_path / "ndsm.tif", [(house, 6.0), (shed, 12.0)])
+    dets = gpd.GeoDataFrame({"id": ["d"], "height": [12.0]}, geometry=[box(0, 0, 21, 10)], crs=CRS)
+    recs = gpd.GeoDataFrame({"record_id": ["h"], "record_height": [6.2]}, geometry=[house], crs=CRS)
+    assert crosscheck(dets, recs).records["height_mismatch"].tolist() == [True]
+    res = crosscheck(dets, recs, ndsm=nd)
+    assert res.records["status"].tolist() == ["matched"]
+    assert res.records["measured_height"].tolist() == pytest.approx([6.0])
+    assert not res.records["height_mismatch"].any()
+    # the detection as a whole still disagrees with the record
+    assert res.buildings["height_mismatch"].tolist() == [True]
+    # a record both readings contradict stays a mismatch; without a record height the
+    # detection's height is kept
+    recs["record_height"] = [20.0]
+    assert crosscheck(dets, recs, ndsm=nd).records["height_mismatch"].tolist() == [True]
+    recs["record_height"] = [np.nan]
+    res = crosscheck(dets, recs, ndsm=nd)
+    assert res.records["measured_height"].tolist() == pytest.approx([12.0])
+
+
 def test_confirmed_parts_needs_every_record_to_agree_and_differ() -> None:
     # detection 0: records 0-1 (6 and 12 m, parts agree); detection 1: records 2-4, of which
     # 3 and 4 carry one height (a split building beside a house); detection 2: records 5-6,

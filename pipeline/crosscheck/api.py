@@ -191,7 +191,7 @@ def crosscheck(
     rec_tol = height_tolerance(rec_height, levels, from_levels, params)
     part_h = confirmed = None
     if ndsm is not None:
-        part_h = _merged_part_heights(cls, det_geoms, rec_work, ndsm, params)
+        part_h = _record_part_heights(cls, det_geoms, rec_work, ndsm, params)
         group = cls.rec_class[cls.link_rec] == "merged"
         confirmed = confirmed_parts(
             cls.link_det[group], cls.link_rec[group], part_h, rec_height, rec_tol, n_det
@@ -296,17 +296,21 @@ def crosscheck(
     return CrosscheckResult(buildings=buildings, records=out_records, report=report)
 
 
-def _merged_part_heights(
+#: Record classes whose records are also measured in their own part of their detection.
+PART_MEASURED = ("merged", "matched", "offset", "changed")
+
+
+def _record_part_heights(
     cls: Classification,
     det_geoms: np.ndarray,
     rec_work: np.ndarray,
     ndsm: str | Path,
     params: CrosscheckParams,
 ) -> np.ndarray:
-    """Per record, its height inside its own share of its merged detection (the nDSM's
-    ``part_height_percentile``, metres); NaN for records outside merged groups."""
+    """Per record, its height inside its own share of its detection (the nDSM's
+    ``part_height_percentile``, metres) for merged and 1:1 records; NaN for the others."""
     out = np.full(len(rec_work), np.nan)
-    link = cls.rec_class[cls.link_rec] == "merged"
+    link = np.isin(cls.rec_class[cls.link_rec], PART_MEASURED)
     if not link.any():
         return out
     ld, lr = cls.link_det[link], cls.link_rec[link]
@@ -322,26 +326,30 @@ def _merged_part_heights(
 def _part_measured(
     measured: np.ndarray, rec_height: np.ndarray, cls: Classification, part_h: np.ndarray
 ) -> np.ndarray:
-    """Measured heights of merged records, read two ways: the closer to the record wins.
+    """Measured heights of merged and 1:1 records, read two ways: the closer to the record wins.
 
     A detection covering several records is either one building the register splits (the
     record should then carry the whole building's height: the detection's) or neighbours
     the segmentation merged (then only the record's own part of the detection measures it:
-    ``part_h``, see :func:`_merged_part_heights`). Where the survey cannot tell which
+    ``part_h``, see :func:`_record_part_heights`). Where the survey cannot tell which
     (:func:`pipeline.crosscheck.heights.confirmed_parts` did not confirm the records), a
     merged record's measured height is whichever reading is closer to its record height
     (its part when the record has none); a mismatch means that neither reading supports
-    the record.
+    the record. A 1:1 record is read the same way: its detection may have swallowed an
+    unrecorded neighbour of another height, which only the part under the record excludes
+    (without a record height it keeps the detection's height).
 
     Split records keep the area-weighted height of their detections: each detection is a
     building measured by the heights stage, and a record covering several buildings is
     best described by their area-weighted height (the LoD1 convention).
     """
-    recs = np.flatnonzero(cls.rec_class == "merged")
+    recs = np.flatnonzero(np.isin(cls.rec_class, PART_MEASURED))
+    merged = cls.rec_class[recs] == "merged"
     out = measured.copy()
     h, whole, rh = part_h[recs], measured[recs], rec_height[recs]
     part_closer = np.abs(h - rh) < np.abs(whole - rh)  # False with any NaN
-    use = np.isfinite(h) & (part_closer | ~np.isfinite(rh) | ~np.isfinite(whole))
+    unknown = merged & (~np.isfinite(rh) | ~np.isfinite(whole))
+    use = np.isfinite(h) & (part_closer | unknown)
     out[recs[use]] = h[use]
     return out
 
