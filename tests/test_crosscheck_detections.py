@@ -13,7 +13,7 @@ import rasterio
 import shapely
 from rasterio.transform import from_origin
 
-from pipeline.crosscheck import CrosscheckParams, crosscheck
+from pipeline.crosscheck import CrosscheckParams, crosscheck, zonal
 from pipeline.crosscheck.classify import classify
 from pipeline.crosscheck.diagnose import cause_counts, diagnose
 from pipeline.crosscheck.drift import estimate_drift
@@ -99,6 +99,25 @@ def test_part_heights_percentile_and_empty(tmp_path: Path) -> None:
     # overlapping parts are each measured whole
     h = part_heights(np.array([box(0, 0, 20, 10), box(10, 0, 10, 10)]), nd, 20)
     assert h.tolist() == pytest.approx([6.0, 12.0])
+    # parts outside the raster get no height
+    assert np.isnan(part_heights(np.array([box(500, 500)]), nd, 70)).all()
+
+
+def test_part_heights_in_chunks_equal_one_read(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rng = np.random.default_rng(3)
+    cells = [(box(x, y, 5, 5), float(h)) for (x, y), h in zip(
+        np.stack(np.meshgrid(np.arange(0, 40, 5), np.arange(0, 20, 5)), -1).reshape(-1, 2),
+        rng.uniform(3, 20, 32), strict=True,
+    )]  # fmt: skip
+    nd = _ndsm(tmp_path / "ndsm.tif", cells)
+    parts = np.array([box(x, y, 7.5, 6) for x, y in rng.uniform(0, 30, (40, 2))])
+    whole = part_heights(parts, nd, 70)
+    assert np.isfinite(whole).sum() >= 30
+    # chunks of 16 px (a tenth of the raster a side): the same heights from many reads
+    monkeypatch.setattr(zonal, "CHUNK_PX", 16)
+    np.testing.assert_array_equal(part_heights(parts, nd, 70), whole)
 
 
 def test_merged_records_measured_in_their_own_part(tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""Heights of footprint parts from the nDSM (m above ground), for merged records.
+"""Heights of footprint parts from the nDSM (m above ground), for merged and 1:1 records.
 
 When the segmentation merges terraced houses into one detection, that detection's single
 height says nothing about each record under it; the part of the detection inside each
@@ -21,6 +21,11 @@ from pipeline.errors import InputIOError
 MIN_PIXELS = 4
 
 
+#: Parts are measured in chunks of about this many pixels a side (grouped by their upper-left
+#: corner), so memory is bounded by the chunk and the largest part, not by the survey.
+CHUNK_PX = 1024
+
+
 def part_heights(parts: np.ndarray, ndsm: str | Path, percentile: float = 70.0) -> np.ndarray:
     """``percentile`` of the nDSM inside each part, metres (NaN: empty or too few pixels).
 
@@ -41,18 +46,45 @@ def part_heights(parts: np.ndarray, ndsm: str | Path, percentile: float = 70.0) 
     idx = np.flatnonzero(ok)
     try:
         with rasterio.open(ndsm) as src:
-            win = from_bounds(*shapely.total_bounds(parts[idx]), transform=src.transform)
-            win = win.round_offsets(op="floor").round_lengths(op="ceil")
-            win = win.intersection(Window(0, 0, src.width, src.height))
-            band = src.read(1, window=win, masked=True)
-            transform = src.window_transform(win)
-    except (rasterio.errors.RasterioIOError, rasterio.errors.WindowError) as exc:
-        if isinstance(exc, rasterio.errors.WindowError):
-            return out
+            t = src.transform
+            b = shapely.bounds(parts[idx])
+            col = np.floor((b[:, 0] - t.c) / t.a / CHUNK_PX)
+            row = np.floor((b[:, 3] - t.f) / t.e / CHUNK_PX)
+            _, chunk = np.unique(np.stack([row, col], axis=1), axis=0, return_inverse=True)
+            for k in range(int(chunk.max()) + 1):
+                sub = idx[chunk.ravel() == k]
+                win = _covering_window(shapely.total_bounds(parts[sub]), t)
+                try:
+                    win = win.intersection(Window(0, 0, src.width, src.height))
+                except rasterio.errors.WindowError:
+                    continue  # these parts lie outside the raster
+                band = src.read(1, window=win, masked=True)
+                values = np.ma.filled(band.astype(float), np.nan)
+                _measure(parts, sub, values, src.window_transform(win), percentile, out)
+    except rasterio.errors.RasterioIOError as exc:
         raise InputIOError(f"cannot read the nDSM: {exc}", path=ndsm) from exc
+    return out
+
+
+def _covering_window(bounds: np.ndarray, transform: rasterio.Affine) -> Window:
+    """The whole-pixel window holding ``bounds`` (xmin, ymin, xmax, ymax) entirely."""
+    win = from_bounds(*bounds, transform=transform)
+    col0, row0 = np.floor(win.col_off), np.floor(win.row_off)
+    col1, row1 = np.ceil(win.col_off + win.width), np.ceil(win.row_off + win.height)
+    return Window(int(col0), int(row0), int(col1 - col0), int(row1 - row0))
+
+
+def _measure(
+    parts: np.ndarray,
+    idx: np.ndarray,
+    values: np.ndarray,
+    transform: rasterio.Affine,
+    percentile: float,
+    out: np.ndarray,
+) -> None:
+    """Write the percentile of ``values`` inside each of ``parts[idx]`` into ``out``."""
     # parts of one group do not overlap (a record's share of one detection), but parts of
     # different groups may (split records): burn them in passes of non-overlapping parts
-    values = np.ma.filled(band.astype(float), np.nan)
     remaining = idx
     while len(remaining):
         tree = shapely.STRtree(parts[remaining])
@@ -79,4 +111,3 @@ def part_heights(parts: np.ndarray, ndsm: str | Path, percentile: float = 70.0) 
         has = count >= MIN_PIXELS
         pos = start + np.floor(percentile / 100.0 * (count - 1)).astype(int)
         out[now[has]] = v[pos[has]]
-    return out
