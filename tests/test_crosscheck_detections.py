@@ -18,7 +18,7 @@ from pipeline.crosscheck.classify import classify
 from pipeline.crosscheck.diagnose import cause_counts, diagnose
 from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.evaluate import score, truth_links
-from pipeline.crosscheck.heights import confirmed_parts
+from pipeline.crosscheck.heights import separate_records
 from pipeline.crosscheck.matching import overlaps, translate_each
 from pipeline.crosscheck.zonal import part_heights
 
@@ -146,11 +146,18 @@ def test_merged_records_measured_in_their_own_part(tmp_path: Path) -> None:
     assert split["measured_height"].tolist() == pytest.approx([10.0, 10.0])
     assert not split["height_mismatch"].any()
     assert split["status"].tolist() == ["merged", "merged"]
-    # a record both readings contradict is a mismatch
+    # records of one height that both readings contradict: merged, both mismatches
+    recs["record_height"] = [3.0, 3.5]
+    wrong = crosscheck(dets, recs, ndsm=nd).records
+    assert wrong["status"].tolist() == ["merged", "merged"]
+    assert wrong["height_mismatch"].tolist() == [True, True]
+    # separate buildings by the register's heights, each judged in its own part only: a
+    # 10.2 m record over the 6 m house is wrong even though the blob reads 10 m
     recs["record_height"] = [10.2, 3.0]
     wrong = crosscheck(dets, recs, ndsm=nd).records
-    assert wrong["height_mismatch"].tolist() == [False, True]
-    assert wrong["status"].tolist() == ["merged", "merged"]
+    assert wrong["status"].tolist() == ["matched", "matched"]
+    assert wrong["measured_height"].tolist() == pytest.approx([6.0, 12.0])
+    assert wrong["height_mismatch"].tolist() == [True, True]
 
 
 def test_one_to_one_record_measured_in_its_own_part(tmp_path: Path) -> None:
@@ -176,21 +183,22 @@ def test_one_to_one_record_measured_in_its_own_part(tmp_path: Path) -> None:
     assert res.records["measured_height"].tolist() == pytest.approx([12.0])
 
 
-def test_confirmed_parts_needs_every_record_to_agree_and_differ() -> None:
-    # detection 0: records 0-1 (6 and 12 m, parts agree); detection 1: records 2-4, of which
-    # 3 and 4 carry one height (a split building beside a house); detection 2: records 5-6,
-    # record 6 without a height; detection 3: records 7-8, record 8's part 3 m off
-    link_det = np.array([0, 0, 1, 1, 1, 2, 2, 3, 3])
-    link_rec = np.arange(9)
-    rec_h = np.array([6.0, 12.0, 5.0, 15.0, 15.0, 6.0, np.nan, 6.0, 12.0])
-    part_h = np.array([6.3, 11.5, 5.0, 15.0, 15.2, 6.0, 12.0, 6.0, 15.0])
+def test_separate_records_by_their_heights() -> None:
+    # detection 0: records 0-1 (6 and 12 m); detection 1: records 2-4, of which 3 and 4 carry
+    # one height (a register-split building beside a 5 m house: only the house is separate);
+    # detection 2: records 5-6, record 6 without a height; detection 3: records 7-8, 1.5 m
+    # apart, within tolerance of each other; links given out of order
+    link_det = np.array([1, 0, 0, 1, 1, 2, 2, 3, 3])
+    link_rec = np.array([2, 0, 1, 3, 4, 5, 6, 7, 8])
+    rec_h = np.array([6.0, 12.0, 5.0, 15.0, 15.4, 6.0, np.nan, 6.0, 7.5])
     tol = np.maximum(1.5, 0.1 * np.nan_to_num(rec_h))
-    ok = confirmed_parts(link_det, link_rec, part_h, rec_h, tol, 4)
-    assert ok.tolist() == [True, True] + [False] * 7
-    # heights 1.5 m apart are within tolerance of each other: not confirmed
-    rec_h[:2] = [6.0, 7.5]
-    part_h[:2] = [6.0, 7.5]
-    assert not confirmed_parts(link_det, link_rec, part_h, rec_h, tol, 4).any()
+    ok = separate_records(link_det, link_rec, rec_h, tol)
+    assert ok.tolist() == [True, True, True] + [False] * 6
+    # a wider tolerance (heights from storeys) joins 6 and 9 m records
+    tol[:2] = [3.5, 3.5]
+    rec_h[1] = 9.0
+    assert separate_records(link_det, link_rec, rec_h, tol)[:2].tolist() == [False, False]
+    assert not separate_records(link_det[:0], link_rec[:0], rec_h, tol).any()
 
 
 def test_score_and_diagnose_with_own_detections(tmp_path: Path) -> None:

@@ -17,9 +17,9 @@ from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.heights import (
     closest_supported,
     compare_heights,
-    confirmed_parts,
     height_tolerance,
     level_range,
+    separate_records,
     weighted_mean_by,
 )
 from pipeline.crosscheck.matching import overlaps
@@ -193,10 +193,9 @@ def crosscheck(
     if ndsm is not None:
         part_h = _record_part_heights(cls, det_geoms, rec_work, ndsm, params)
         group = cls.rec_class[cls.link_rec] == "merged"
-        confirmed = confirmed_parts(
-            cls.link_det[group], cls.link_rec[group], part_h, rec_height, rec_tol, n_det
-        )
-        # the register's separate buildings, merged by the segmentation: records confirmed
+        confirmed = separate_records(cls.link_det[group], cls.link_rec[group], rec_height, rec_tol)
+        # the register's separate buildings, merged by the segmentation: matched, each
+        # judged in its own part
         cls = replace(cls, rec_class=np.where(confirmed, "matched", cls.rec_class))
     dp, rp = cls.det_partner, cls.rec_partner
     det_rec_h = _take(rec_height, dp, np.nan)
@@ -332,7 +331,7 @@ def _part_measured(
     record should then carry the whole building's height: the detection's) or neighbours
     the segmentation merged (then only the record's own part of the detection measures it:
     ``part_h``, see :func:`_record_part_heights`). Where the survey cannot tell which
-    (:func:`pipeline.crosscheck.heights.confirmed_parts` did not confirm the records), a
+    (:func:`pipeline.crosscheck.heights.separate_records` did not confirm the records), a
     merged record's measured height is whichever reading is closer to its record height
     (its part when the record has none); a mismatch means that neither reading supports
     the record. A 1:1 record is read the same way: its detection may have swallowed an

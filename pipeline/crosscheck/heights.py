@@ -52,40 +52,39 @@ def weighted_mean_by(
         return np.where(den > 0, num / den, np.nan)
 
 
-def confirmed_parts(
+def separate_records(
     link_det: np.ndarray,
     link_rec: np.ndarray,
-    part_height: np.ndarray,
     record_height: np.ndarray,
     tolerance: np.ndarray,
-    n_det: int,
 ) -> np.ndarray:
-    """Per record, whether the survey confirms it as its own building inside a merged detection.
+    """Per record, whether the register itself says it is a building of its own inside a
+    merged detection.
 
     ``link_det``/``link_rec``: the links of the ``merged`` groups (one detection, >= 2
-    records); ``part_height``: each record's height measured in its own part of the detection
-    (nDSM percentile), ``record_height`` and ``tolerance`` (:func:`height_tolerance`) per
-    record, metres. A group is confirmed when its records give heights that differ pairwise by
-    more than their tolerance and each record's part measures its own record's height within
-    tolerance: the register says these are buildings of different heights and the survey
-    agrees under each footprint, so the segmentation merged neighbours. A register that splits
-    one building gives its pieces one height, so its groups never qualify; any unknown height
-    leaves the group unconfirmed.
+    records, each record in one group); ``record_height`` and ``tolerance``
+    (:func:`height_tolerance`) per record, metres. A record is separate when its height
+    differs by more than the larger tolerance from every other record's height in its group:
+    a register that splits one building gives its pieces one height, so a record of another
+    height is another building, which the segmentation merged with its neighbours. Records
+    of equal (or unknown) heights stay unconfirmed: they look exactly like a split register.
     """
-    n_rec = len(record_height)
-    out = np.zeros(n_rec, bool)
+    out = np.zeros(len(record_height), bool)
     if not len(link_det):
         return out
-    rh, tol = record_height[link_rec], tolerance[link_rec]
+    order = np.argsort(link_det, kind="stable")
+    d, r = link_det[order], link_rec[order]
+    start = np.searchsorted(d, d)
+    size = np.searchsorted(d, d, side="right") - start
+    # every ordered pair (i, j) of links within a group, i == j included
+    i = np.repeat(np.arange(len(d)), size)
+    j = start[i] + np.arange(len(i)) - np.repeat(np.cumsum(size) - size, size)
+    hi, hj = record_height[r[i]], record_height[r[j]]
     with np.errstate(invalid="ignore"):
-        agree = np.abs(part_height[link_rec] - rh) <= tol  # False with any NaN
-    bad = np.bincount(link_det[~agree], minlength=n_det) > 0
-    order = np.lexsort((rh, link_det))
-    d, h, t = link_det[order], rh[order], tol[order]
-    with np.errstate(invalid="ignore"):
-        close = (d[1:] == d[:-1]) & ~(h[1:] - h[:-1] > np.maximum(t[1:], t[:-1]))
-    bad |= np.bincount(d[1:][close], minlength=n_det) > 0
-    out[link_rec[~bad[link_det]]] = True
+        apart = np.abs(hi - hj) > np.maximum(tolerance[r[i]], tolerance[r[j]])  # NaN: False
+    clash = (i != j) & ~apart
+    ok = np.isfinite(record_height[r]) & (np.bincount(i[clash], minlength=len(d)) == 0)
+    out[r[ok]] = True
     return out
 
 
