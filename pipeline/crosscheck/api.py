@@ -139,11 +139,13 @@ def crosscheck(
     mapping:
         The records mapping, only echoed in the report.
     ndsm:
-        Optional nDSM raster (m above ground, working CRS). Given, a ``merged`` record is
-        also measured inside its own share of the detection (``part_height_percentile`` of
-        the nDSM), and the reading closer to its record height is kept: the whole
-        detection's height mixes every record under it when the segmentation merged
-        terraced houses, the part's misses the whole when the register split a building.
+        Optional nDSM raster (m above ground, working CRS). Given, a ``merged`` or 1:1
+        record is also measured inside its own share of the detection
+        (``part_height_percentile`` of the nDSM), and the reading closer to its record
+        height is kept: the whole detection's height mixes every building under it when the
+        segmentation merged neighbours, the part's misses the whole when the register split
+        a building. A merged record whose height differs from every other record's in its
+        group is ``matched`` (the register's own building) and judged on its part alone.
 
     Raises
     ------
