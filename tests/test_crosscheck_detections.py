@@ -183,6 +183,33 @@ def test_one_to_one_record_measured_in_its_own_part(tmp_path: Path) -> None:
     assert res.records["measured_height"].tolist() == pytest.approx([12.0])
 
 
+def test_split_record_measured_in_its_part(tmp_path: Path) -> None:
+    # one two-level building (12 m over 70 %, 4 m over 30 %) that the segmentation cut at the
+    # level change; its record carries the whole roof's LoD1.2 height (p70: 12 m), which the
+    # detections' area-weighted mean (9.6 m) misses
+    upper, lower = box(0, 0, 14, 10), box(14, 0, 6, 10)
+    nd = _ndsm(tmp_path / "ndsm.tif", [(upper, 12.0), (lower, 4.0)])
+    dets = gpd.GeoDataFrame(
+        {"id": ["u", "l"], "height": [12.0, 4.0]}, geometry=[upper, lower], crs=CRS
+    )
+    recs = gpd.GeoDataFrame(
+        {"record_id": ["r"], "record_height": [12.2]}, geometry=[box(0, 0, 20, 10)], crs=CRS
+    )
+    whole = crosscheck(dets, recs).records
+    assert whole["status"].tolist() == ["split"]
+    assert whole["measured_height"].tolist() == pytest.approx([9.6])
+    assert whole["height_mismatch"].tolist() == [True]
+    res = crosscheck(dets, recs, ndsm=nd).records
+    assert res["measured_height"].tolist() == pytest.approx([12.0])
+    assert res["height_mismatch"].tolist() == [False]
+    # a register that merged a 12 m and a 4 m building into one record of their
+    # area-weighted height keeps that reading
+    recs["record_height"] = [9.5]
+    res = crosscheck(dets, recs, ndsm=nd).records
+    assert res["measured_height"].tolist() == pytest.approx([9.6])
+    assert res["height_mismatch"].tolist() == [False]
+
+
 def test_separate_records_by_their_heights() -> None:
     # detection 0: records 0-1 (6 and 12 m); detection 1: records 2-4, of which 3 and 4 carry
     # one height (a register-split building beside a 5 m house: only the house is separate);

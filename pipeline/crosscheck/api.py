@@ -139,8 +139,8 @@ def crosscheck(
     mapping:
         The records mapping, only echoed in the report.
     ndsm:
-        Optional nDSM raster (m above ground, working CRS). Given, a ``merged`` or 1:1
-        record is also measured inside its own share of the detection
+        Optional nDSM raster (m above ground, working CRS). Given, a ``merged``, ``split``
+        or 1:1 record is also measured inside its own share of its detection(s)
         (``part_height_percentile`` of the nDSM), and the reading closer to its record
         height is kept: the whole detection's height mixes every building under it when the
         segmentation merged neighbours, the part's misses the whole when the register split
@@ -298,7 +298,7 @@ def crosscheck(
 
 
 #: Record classes whose records are also measured in their own part of their detection.
-PART_MEASURED = ("merged", "matched", "offset", "changed")
+PART_MEASURED = ("merged", "split", "matched", "offset", "changed")
 
 
 def _record_part_heights(
@@ -308,8 +308,9 @@ def _record_part_heights(
     ndsm: str | Path,
     params: CrosscheckParams,
 ) -> np.ndarray:
-    """Per record, its height inside its own share of its detection (the nDSM's
-    ``part_height_percentile``, metres) for merged and 1:1 records; NaN for the others."""
+    """Per record, its height inside its own share of its detection(s) (the nDSM's
+    ``part_height_percentile``, metres) for merged, split and 1:1 records; NaN for the
+    others."""
     out = np.full(len(rec_work), np.nan)
     link = np.isin(cls.rec_class[cls.link_rec], PART_MEASURED)
     if not link.any():
@@ -327,7 +328,7 @@ def _record_part_heights(
 def _part_measured(
     measured: np.ndarray, rec_height: np.ndarray, cls: Classification, part_h: np.ndarray
 ) -> np.ndarray:
-    """Measured heights of merged and 1:1 records, read two ways: the closer to the record wins.
+    """Measured heights of merged, split and 1:1 records, read two ways: the closer wins.
 
     A detection covering several records is either one building the register splits (the
     record should then carry the whole building's height: the detection's) or neighbours
@@ -340,9 +341,12 @@ def _part_measured(
     unrecorded neighbour of another height, which only the part under the record excludes
     (without a record height it keeps the detection's height).
 
-    Split records keep the area-weighted height of their detections: each detection is a
-    building measured by the heights stage, and a record covering several buildings is
-    best described by their area-weighted height (the LoD1 convention).
+    A split record is read both ways too: the area-weighted height of its detections (a
+    register that merges buildings of different heights into one record is best described
+    by it, the LoD1 convention) and its part, the percentile over all of its detections
+    inside it (one multi-level building that the segmentation cut at a level change: its
+    record carries the whole roof's LoD1.2 height, which the area-weighted mean of the
+    levels misses). Without a record height it keeps the area-weighted height.
     """
     recs = np.flatnonzero(np.isin(cls.rec_class, PART_MEASURED))
     merged = cls.rec_class[recs] == "merged"

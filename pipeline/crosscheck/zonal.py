@@ -1,4 +1,4 @@
-"""Heights of footprint parts from the nDSM (m above ground), for merged and 1:1 records.
+"""Heights of footprint parts from the nDSM (m above ground), for the records of the cross-check.
 
 When the segmentation merges terraced houses into one detection, that detection's single
 height says nothing about each record under it; the part of the detection inside each
