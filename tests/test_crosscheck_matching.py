@@ -152,8 +152,16 @@ def test_fragments_do_not_split_a_record() -> None:
     cls = classify(dets, rec, overlaps(dets, rec), np.ones(1), params)
     assert cls.rec_class.tolist() == ["changed"]
     assert cls.det_class.tolist() == ["changed", "part"]
+    # a fragment inside a record of a merged group is a part of that building too
+    recs = np.array([box(0, y0, 10, 10), box(10, y0, 10, 10)])
+    dets = np.array([box(0, y0, 20, 8), box(3, y0 + 8.5, 4, 1.5)])
+    cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
+    assert cls.rec_class.tolist() == ["merged", "merged"]
+    assert cls.det_class.tolist() == ["merged", "part"]
+    assert cls.det_partner[1] == 0
     # fragment_ratio 0 counts every detection inside the record
     zero = params.model_copy(update={"fragment_ratio": 0.0})
+    dets = np.array([halves[0], fragment])
     cls = classify(dets, rec, overlaps(dets, rec), np.ones(1), zero)
     assert cls.rec_class.tolist() == ["split"]
     assert cls.det_class.tolist() == ["split", "split"]

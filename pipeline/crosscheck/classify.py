@@ -12,9 +12,9 @@ Classes (see docs/crosscheck.md):
   displacement >= ``offset_min_m``, the outlines agree once shifted by it, and the shift
   removes at least ``offset_explained_ratio`` of the disagreement 1 - IoU), or
   ``changed`` (overlapping but the outlines disagree even once shifted).
-- ``part``: a detection left over that lies mostly inside a record of a 1:1 pair (a piece
-  of that building smaller than ``fragment_ratio`` of it: an annex, a rooftop structure or a
-  segmentation fragment, not a building the register lacks).
+- ``part``: a detection left over that lies mostly inside a record of a 1:1 pair or of a
+  merged group (a piece of that building: an annex, a rooftop structure or a segmentation
+  fragment, not a building the register lacks).
 - ``new``: a detection left without a record; ``missing``: a record left without a
   detection and inside coverage; ``out_of_coverage``: such a record mostly outside coverage.
 
@@ -148,11 +148,12 @@ def classify(
     det_class[one.det] = cls
     rec_class[one.rec] = cls
 
-    # parts: detections left over inside a record of a 1:1 pair (smaller than fragment_ratio
-    # of it, or it would have been split)
-    in_pair = np.zeros(n_rec, bool)
-    in_pair[one.rec] = True
-    e_part = det_inside & in_pair[sig.rec] & ~np.isin(np.arange(n_det), one.det)[sig.det]
+    # parts: detections left over that lie mostly inside a record another detection already
+    # accounts for (1:1 or merged): pieces of that building, not unrecorded buildings
+    found = np.isin(rec_class, ("matched", "offset", "changed", "merged"))
+    e_part = (
+        (sig.det_ratio >= params.contain_ratio) & (det_class[sig.det] == "new") & found[sig.rec]
+    )
     det_class[sig.det[e_part]] = "part"
 
     # records left alone: judged only when mostly inside coverage
