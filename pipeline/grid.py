@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from affine import Affine
 from rasterio.crs import CRS
-from rasterio.windows import Window
+from rasterio.windows import Window, from_bounds
 from rasterio.windows import bounds as window_bounds
 
 from pipeline.types import BBox
@@ -135,6 +135,17 @@ class Tile:
 
     def padded_bounds(self, grid: WorkingGrid) -> BBox:
         return tuple(window_bounds(self.padded, grid.transform))  # type: ignore[return-value]
+
+
+def covering_window(bounds: BBox, transform: Affine) -> Window:
+    """The whole-pixel window holding ``bounds`` (xmin, ymin, xmax, ymax, CRS units) entirely:
+    near edges floored, far edges ceiled (rounding offsets and lengths separately can lose the
+    last pixel column or row). North-up ``transform``; not clipped to any raster."""
+    win = from_bounds(*bounds, transform=transform)
+    col0, row0 = math.floor(win.col_off), math.floor(win.row_off)
+    col1 = math.ceil(win.col_off + win.width)
+    row1 = math.ceil(win.row_off + win.height)
+    return Window(col0, row0, col1 - col0, row1 - row0)
 
 
 def window_tuple(window: Window) -> tuple[int, int, int, int]:

@@ -1,8 +1,10 @@
 from __future__ import annotations
 
 import numpy as np
+from affine import Affine
+from rasterio.windows import Window
 
-from pipeline.grid import WorkingGrid, make_tiles
+from pipeline.grid import WorkingGrid, covering_window, make_tiles
 
 
 def test_grid_snaps_outwards_to_origin_multiples() -> None:
@@ -35,3 +37,12 @@ def test_tiles_partition_the_grid_and_pad_inside_it() -> None:
 def test_grid_roundtrips_through_dict() -> None:
     g = WorkingGrid.from_bounds("EPSG:32633", (0, 0, 10, 10), 0.1)
     assert WorkingGrid.from_dict(g.to_dict()) == g
+
+
+def test_covering_window_holds_the_far_edge() -> None:
+    t = Affine(0.5, 0, 100.0, 0, -0.5, 200.0)  # 0.5 m pixels, origin (100, 200)
+    # columns 10.7 .. 20.2 and rows 4.2 .. 9.9: rounding offset and length separately would
+    # give width ceil(9.5) = 10 from column 10, losing column 20 where the box ends
+    win = covering_window((105.35, 195.05, 110.1, 197.9), t)
+    assert win == Window(10, 4, 11, 6)
+    assert covering_window((105.0, 195.0, 110.0, 198.0), t) == Window(10, 4, 10, 6)

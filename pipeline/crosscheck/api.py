@@ -234,8 +234,7 @@ def crosscheck(
         w_m = weighted_mean_by(cls.link_rec, det_height[cls.link_det], cls.link_inter_m2, n_rec)
         measured = np.where(split, w_m, measured)
     if part_h is not None:
-        measured = _part_measured(measured, rec_height, cls, part_h)
-        measured[confirmed] = part_h[confirmed]
+        measured = _part_measured(measured, rec_height, cls, part_h, own_part=confirmed)
     rec_delta, rec_mismatch = compare_heights(measured, rec_height, rec_tol)
 
     # --- outputs ----------------------------------------------------------------------
@@ -326,7 +325,11 @@ def _record_part_heights(
 
 
 def _part_measured(
-    measured: np.ndarray, rec_height: np.ndarray, cls: Classification, part_h: np.ndarray
+    measured: np.ndarray,
+    rec_height: np.ndarray,
+    cls: Classification,
+    part_h: np.ndarray,
+    own_part: np.ndarray,
 ) -> np.ndarray:
     """Measured heights of merged, split and 1:1 records, read two ways: the closer wins.
 
@@ -347,6 +350,9 @@ def _part_measured(
     inside it (one multi-level building that the segmentation cut at a level change: its
     record carries the whole roof's LoD1.2 height, which the area-weighted mean of the
     levels misses). Without a record height it keeps the area-weighted height.
+
+    Records in ``own_part`` (the register's separate buildings inside a merged detection,
+    :func:`pipeline.crosscheck.heights.separate_records`) are judged on their part alone.
     """
     recs = np.flatnonzero(np.isin(cls.rec_class, PART_MEASURED))
     merged = cls.rec_class[recs] == "merged"
@@ -356,6 +362,7 @@ def _part_measured(
     unknown = merged & (~np.isfinite(rh) | ~np.isfinite(whole))
     use = np.isfinite(h) & (part_closer | unknown)
     out[recs[use]] = h[use]
+    out[own_part] = part_h[own_part]
     return out
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -18,24 +18,8 @@ DetectionClass = Literal["matched", "offset", "changed", "split", "merged", "par
 RecordClass = Literal[
     "matched", "offset", "changed", "split", "merged", "missing", "out_of_coverage"
 ]
-DETECTION_CLASSES: tuple[str, ...] = (
-    "matched",
-    "offset",
-    "changed",
-    "split",
-    "merged",
-    "part",
-    "new",
-)
-RECORD_CLASSES: tuple[str, ...] = (
-    "matched",
-    "offset",
-    "changed",
-    "split",
-    "merged",
-    "missing",
-    "out_of_coverage",
-)
+DETECTION_CLASSES: tuple[str, ...] = get_args(DetectionClass)
+RECORD_CLASSES: tuple[str, ...] = get_args(RecordClass)
 
 
 class _Model(BaseModel):

@@ -13,9 +13,10 @@ import numpy as np
 import rasterio
 import shapely
 from rasterio import features
-from rasterio.windows import Window, from_bounds
+from rasterio.windows import Window
 
 from pipeline.errors import InputIOError
+from pipeline.grid import covering_window
 
 #: Parts with fewer valid pixels than this get no height (NaN).
 MIN_PIXELS = 4
@@ -50,10 +51,11 @@ def part_heights(parts: np.ndarray, ndsm: str | Path, percentile: float = 70.0) 
             b = shapely.bounds(parts[idx])
             col = np.floor((b[:, 0] - t.c) / t.a / CHUNK_PX)
             row = np.floor((b[:, 3] - t.f) / t.e / CHUNK_PX)
-            _, chunk = np.unique(np.stack([row, col], axis=1), axis=0, return_inverse=True)
-            for k in range(int(chunk.max()) + 1):
-                sub = idx[chunk.ravel() == k]
-                win = _covering_window(shapely.total_bounds(parts[sub]), t)
+            order = np.lexsort((col, row))
+            key = np.stack([row[order], col[order]], axis=1)
+            cuts = np.flatnonzero((key[1:] != key[:-1]).any(axis=1)) + 1
+            for sub in np.split(idx[order], cuts):
+                win = covering_window(tuple(shapely.total_bounds(parts[sub])), t)
                 try:
                     win = win.intersection(Window(0, 0, src.width, src.height))
                 except rasterio.errors.WindowError:
@@ -64,14 +66,6 @@ def part_heights(parts: np.ndarray, ndsm: str | Path, percentile: float = 70.0) 
     except rasterio.errors.RasterioIOError as exc:
         raise InputIOError(f"cannot read the nDSM: {exc}", path=ndsm) from exc
     return out
-
-
-def _covering_window(bounds: np.ndarray, transform: rasterio.Affine) -> Window:
-    """The whole-pixel window holding ``bounds`` (xmin, ymin, xmax, ymax) entirely."""
-    win = from_bounds(*bounds, transform=transform)
-    col0, row0 = np.floor(win.col_off), np.floor(win.row_off)
-    col1, row1 = np.ceil(win.col_off + win.width), np.ceil(win.row_off + win.height)
-    return Window(int(col0), int(row0), int(col1 - col0), int(row1 - row0))
 
 
 def _measure(

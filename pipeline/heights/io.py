@@ -8,9 +8,10 @@ import numpy as np
 import pandas as pd
 import rasterio
 import shapely
-from rasterio.windows import Window, from_bounds
+from rasterio.windows import Window
 
 from pipeline.errors import CRSError, InputDataError, InputIOError
+from pipeline.grid import covering_window
 from pipeline.heights.core import _geometries, measure_buildings
 from pipeline.heights.params import HeightsParams
 from pipeline.heights.quality import check_unmeasurable
@@ -81,11 +82,11 @@ def measure_from_rasters(
         valid_geoms = geoms[~(shapely.is_missing(geoms) | shapely.is_empty(geoms))]
         if len(valid_geoms):
             x0, y0, x1, y1 = shapely.total_bounds(valid_geoms)
-            win = from_bounds(x0 - margin, y0 - margin, x1 + margin, y1 + margin,
-                              dsm_src.transform)  # fmt: skip
-            c0, r0 = max(0, int(np.floor(win.col_off))), max(0, int(np.floor(win.row_off)))
-            c1 = min(dsm_src.width, int(np.ceil(win.col_off + win.width)))
-            r1 = min(dsm_src.height, int(np.ceil(win.row_off + win.height)))
+            win = covering_window((x0 - margin, y0 - margin, x1 + margin, y1 + margin),
+                                  dsm_src.transform)  # fmt: skip
+            c0, r0 = max(0, win.col_off), max(0, win.row_off)
+            c1 = min(dsm_src.width, win.col_off + win.width)
+            r1 = min(dsm_src.height, win.row_off + win.height)
             win = Window(c0, r0, max(1, c1 - c0), max(1, r1 - r0))
         else:
             win = Window(0, 0, 1, 1)
