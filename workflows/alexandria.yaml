@@ -1,5 +1,5 @@
-# Alexandria, Virginia (USA): real 2 m DSM and DTM (EPSG:26918) with building records.
-# Data: ../shared/data/alexandria (opengeos/data, MIT); override the folder with TWIN_SHARED_DATA.
+# Alexandria (USA): DSM, DTM and building records read in place from ../shared/data/alexandria
+# (its README gives sources, licences and quirks); override the folder with TWIN_SHARED_DATA.
 name: alexandria
 inputs:
   dsm: ${TWIN_SHARED_DATA:-../../shared/data}/alexandria/dsm.tif

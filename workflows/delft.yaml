@@ -1,6 +1,5 @@
-# Delft (the Netherlands): AHN3 airborne lidar (classified, no colour, no CRS in the files).
-# Data: ../shared/data/delft (tudelft3d/3dfier example data; AHN3 and BGT are Dutch open data);
-# override the folder with TWIN_SHARED_DATA.
+# Delft (the Netherlands): AHN3 LAZ and BGT records read in place from ../shared/data/delft
+# (its README gives sources, licences and quirks); override the folder with TWIN_SHARED_DATA.
 name: delft
 inputs:
   point_clouds:

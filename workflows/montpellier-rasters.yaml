@@ -1,6 +1,6 @@
-# Montpellier (France), IGN tile 77055_627760: the real BD ORTHO image at 0.2 m (a non-authority
-# WKT equivalent to Lambert-93, nodata 255) with IGN's own 0.5 m DSM and DTM (EPSG:2154, IGN69).
-# Data: ../shared/data/montpellier (IGNF, MIT / Etalab 2.0); override with TWIN_SHARED_DATA.
+# Montpellier (France), tile 77055_627760: orthophoto and IGN's reference DSM/DTM read in place
+# from ../shared/data/montpellier (its README gives sources, licences and quirks); override the
+# folder with TWIN_SHARED_DATA.
 name: montpellier-rasters
 inputs:
   orthophoto: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_rgb_77055_627760_20cm.tif

@@ -1,8 +1,7 @@
-# Montpellier (France), a real RGB + elevation survey: IGN's BD ORTHO image (0.2 m GeoTIFF,
-# non-authority WKT equivalent to Lambert-93, nodata 255) with IGN LiDAR HD tiles (LAZ,
-# classified, colour fields all zero) for the DSM and DTM. The grid is IGN's 0.5 m grid (cells
-# centred on multiples of 0.5 m), so our DSM/DTM compare cell by cell with reference/.
-# Data: ../shared/data/montpellier (IGNF, MIT / Etalab 2.0); override with TWIN_SHARED_DATA.
+# Montpellier (France): orthophoto and LAZ tiles read in place from ../shared/data/montpellier
+# (its README gives sources, licences and quirks); override the folder with TWIN_SHARED_DATA.
+# The grid is IGN's 0.5 m grid (cells centred on multiples of 0.5 m), so our DSM/DTM compare
+# cell by cell with the folder's reference/ rasters.
 name: montpellier
 inputs:
   orthophoto: ${TWIN_SHARED_DATA:-../../shared/data}/montpellier/ortho_rgb_77055_627760_20cm.tif
