@@ -25,7 +25,8 @@ stage's own ``segment_tile`` task: COG window reads, GeoJSON + uint8 probability
 overview-pyramid writes, then its merge and probability-COG tasks, side by side on the two
 workers after the tiles as the stage's scheduler runs them (until 2026-12-20 the bench ran them
 one after the other in the main process: the shorter task's time more, 0.04-0.09 s);
-``stage-io-int8`` the same with the int8 model). Only the ``stage-io``
+``stage-io-int8`` / ``stage-io-35cm`` the same with the int8 model / the 0.35 m model). Only
+the ``stage-io``
 variants include I/O. They read the survey as working COGs written by the ingest stage's own
 mosaic task (``--inputs cog``, codec ``--compression``, default the ingest stage's default;
 cached beside the survey, keyed by codec, predictors and block size) or the sample's tiled
@@ -67,6 +68,7 @@ VARIANTS = {
     # the stage's own tile task (COG window reads, GeoJSON + GeoTIFF writes) and its merge
     "stage-io": ("building-rgbn-unet8", "fused", None, True),
     "stage-io-int8": ("building-rgbn-unet8-int8", "fused", None, True),
+    "stage-io-35cm": ("building-rgbn-unet8-35cm", "fused", None, True),
 }
 
 _SURVEY: dict[str, Any] = {}  # set before forking: workers inherit the arrays (copy-on-write)

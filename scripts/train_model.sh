@@ -14,6 +14,12 @@ CACHE=${TWIN_TRAIN_CACHE:-/tmp/twin-train-cache}
 # static int8 (QDQ) variant, calibrated on training seeds only
 "$PY" -m pipeline.segmentation.train.quantise building-rgbn-unet8 \
   pipeline/models/building-rgbn-unet8-int8.onnx --seeds 1000-1003 --cache "$CACHE"
+# the same U-Net at 0.35 m, opt-in (`model: building-rgbn-unet8-35cm`): ~1.35x the stage's
+# throughput for more segmentation splits and merges (docs/segmentation.md, "Model GSD")
+"$PY" -m pipeline.segmentation.train --name building-rgbn-unet8-35cm --version 1.0.0 \
+  --channels red,green,blue,ndsm --gsd-m 0.35 --width 8 \
+  --train-seeds 1000-1039 --val-seeds 1900-1901 --extent-m 200 \
+  --epochs 8 --patches 320 --patch-px 192 --batch 8 --lr 3e-3 --edge-weight 2 --wall-weight 8 --seed 0 --cache "$CACHE"
 # nDSM-only variant for surveys without imagery (opt-in with `model: building-ndsm-unet8`;
 # the default fallback stays the nDSM rule, which does better on the real lidar survey)
 "$PY" -m pipeline.segmentation.train --name building-ndsm-unet8 --version 1.0.0 \

@@ -43,12 +43,26 @@ def test_bundled_models_are_small_and_carded() -> None:
     assert card.classes[card.building_class] == "building"
     assert card.provenance.epochs and card.provenance.train_seeds
     assert not set(card.provenance.train_seeds) & {1, 2, 3, 4, 5}
-    q = MODELS_DIR / f"{DEFAULT_MODEL}-int8.onnx"
-    assert q.stat().st_size <= 5_000_000
-    card_q, session_q = load_model(q)
-    assert card_q.channel_names == card.channel_names and session_q is not None
+    card_q = read_card(MODELS_DIR / f"{DEFAULT_MODEL}-int8.card.yaml")
+    assert card_q.channel_names == card.channel_names
     rule = read_card(MODELS_DIR / "ndsm-rule.card.yaml")
     assert rule.kind == "rule" and rule.channel_names == ["ndsm"]
+
+
+def test_every_bundled_card_matches_its_graph() -> None:
+    """Each bundled ONNX model loads (card checked against the graph), is <= 5 MB and was
+    trained on seeds disjoint from the evaluation seeds 1-5."""
+    names = sorted(p.name.removesuffix(".onnx") for p in MODELS_DIR.glob("*.onnx"))
+    assert {DEFAULT_MODEL, f"{DEFAULT_MODEL}-int8", f"{DEFAULT_MODEL}-35cm"} <= set(names)
+    for name in names:
+        card, session = load_model(name)
+        assert session is not None and card.name == name
+        assert (MODELS_DIR / f"{name}.onnx").stat().st_size <= 5_000_000
+        assert not set(card.provenance.train_seeds) & {1, 2, 3, 4, 5}
+    # the opt-in fast model: the default's inputs and classes on a coarser model grid
+    fast, default = load_model(f"{DEFAULT_MODEL}-35cm")[0], read_card(BUNDLED_CARD)
+    assert fast.channel_names == default.channel_names and fast.classes == default.classes
+    assert (fast.gsd_m, default.gsd_m) == (0.35, 0.25)
 
 
 def test_load_model_is_cached_and_checks_graph() -> None:

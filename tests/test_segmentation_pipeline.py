@@ -38,9 +38,14 @@ def test_window_outputs(survey) -> None:  # noqa: ANN001
     assert (gdf.source == card.source).all() and gdf.crs is not None
 
 
-def test_accuracy_on_unseen_seed(survey) -> None:  # noqa: ANN001
+# the default and the opt-in 0.35 m model (docs/segmentation.md, "Model GSD")
+MODELS = ["building-rgbn-unet8", "building-rgbn-unet8-35cm"]
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_accuracy_on_unseen_seed(survey, model: str) -> None:  # noqa: ANN001
     rasters, transform, crs, truth = survey
-    card, session = load_model()
+    card, session = load_model(model)
     gdf, _ = segment_arrays(rasters, transform, crs, card=card, session=session)
     rep = evaluate(gdf, truth, gsd_m=0.1)
     # small survey (few buildings): looser than the targets, which bench/ measures
@@ -49,9 +54,10 @@ def test_accuracy_on_unseen_seed(survey) -> None:  # noqa: ANN001
     assert rep.boundary.median_m is not None and rep.boundary.median_m <= 0.3
 
 
-def test_seams_and_stable_ids(survey) -> None:  # noqa: ANN001
+@pytest.mark.parametrize("model", MODELS)
+def test_seams_and_stable_ids(survey, model: str) -> None:  # noqa: ANN001
     rasters, transform, crs, _ = survey
-    card, session = load_model()
+    card, session = load_model(model)
     whole, _ = segment_arrays(
         rasters, transform, crs, card=card, session=session, tile_size_m=200.0
     )
