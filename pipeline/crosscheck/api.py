@@ -234,7 +234,7 @@ def crosscheck(
         w_m = weighted_mean_by(cls.link_rec, det_height[cls.link_det], cls.link_inter_m2, n_rec)
         measured = np.where(split, w_m, measured)
     if part_h is not None:
-        measured = _part_measured(measured, rec_height, cls, part_h, own_part=confirmed)
+        measured = _part_measured(measured, rec_height, cls.rec_class, part_h, own_part=confirmed)
     rec_delta, rec_mismatch = compare_heights(measured, rec_height, rec_tol)
 
     # --- outputs ----------------------------------------------------------------------
@@ -327,7 +327,7 @@ def _record_part_heights(
 def _part_measured(
     measured: np.ndarray,
     rec_height: np.ndarray,
-    cls: Classification,
+    rec_class: np.ndarray,
     part_h: np.ndarray,
     own_part: np.ndarray,
 ) -> np.ndarray:
@@ -354,14 +354,11 @@ def _part_measured(
     Records in ``own_part`` (the register's separate buildings inside a merged detection,
     :func:`pipeline.crosscheck.heights.separate_records`) are judged on their part alone.
     """
-    recs = np.flatnonzero(np.isin(cls.rec_class, PART_MEASURED))
-    merged = cls.rec_class[recs] == "merged"
-    out = measured.copy()
-    h, whole, rh = part_h[recs], measured[recs], rec_height[recs]
-    part_closer = np.abs(h - rh) < np.abs(whole - rh)  # False with any NaN
-    unknown = merged & (~np.isfinite(rh) | ~np.isfinite(whole))
-    use = np.isfinite(h) & (part_closer | unknown)
-    out[recs[use]] = h[use]
+    # part_h is NaN outside PART_MEASURED, so those records keep ``measured``
+    part_closer = np.abs(part_h - rec_height) < np.abs(measured - rec_height)  # NaN: False
+    unknown = (rec_class == "merged") & (~np.isfinite(rec_height) | ~np.isfinite(measured))
+    use = np.isfinite(part_h) & (part_closer | unknown)
+    out = np.where(use, part_h, measured)
     out[own_part] = part_h[own_part]
     return out
 
