@@ -15,7 +15,8 @@ CACHE=${TWIN_TRAIN_CACHE:-/tmp/twin-train-cache}
 "$PY" -m pipeline.segmentation.train.quantise building-rgbn-unet8 \
   pipeline/models/building-rgbn-unet8-int8.onnx --seeds 1000-1003 --cache "$CACHE"
 # the same U-Net at 0.35 m, opt-in (`model: building-rgbn-unet8-35cm`): ~1.35x the stage's
-# throughput for more segmentation splits and merges (docs/segmentation.md, "Model GSD")
+# throughput for more segmentation splits and cross-check errors
+# (docs/segmentation.md, "Model GSD")
 "$PY" -m pipeline.segmentation.train --name building-rgbn-unet8-35cm --version 1.0.0 \
   --channels red,green,blue,ndsm --gsd-m 0.35 --width 8 \
   --train-seeds 1000-1039 --val-seeds 1900-1901 --extent-m 200 \
