@@ -225,6 +225,15 @@ def test_separate_records_by_their_heights() -> None:
     tol[:2] = [3.5, 3.5]
     rec_h[1] = 9.0
     assert separate_records(link_det, link_rec, rec_h, tol)[:2].tolist() == [False, False]
+    # ... unless both give storeys (2 and 3): two counts of one register compare exactly;
+    # a storey count against a height keeps the storey's tolerance
+    storeys = np.full(len(rec_h), np.nan)
+    storeys[:2] = [2, 3]
+    assert separate_records(link_det, link_rec, rec_h, tol, storeys)[:2].tolist() == [True] * 2
+    storeys[:2] = [3, np.nan]
+    assert separate_records(link_det, link_rec, rec_h, tol, storeys)[:2].tolist() == [False] * 2
+    storeys[:2] = [3, 3]  # one count on both: a register that split one building
+    assert separate_records(link_det, link_rec, rec_h, tol, storeys)[:2].tolist() == [False] * 2
     assert not separate_records(link_det[:0], link_rec[:0], rec_h, tol).any()
 
 

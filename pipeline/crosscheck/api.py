@@ -195,7 +195,10 @@ def crosscheck(
     if ndsm is not None:
         part_h = _record_part_heights(cls, det_geoms, rec_work, ndsm, params)
         group = cls.rec_class[cls.link_rec] == "merged"
-        confirmed = separate_records(cls.link_det[group], cls.link_rec[group], rec_height, rec_tol)
+        storeys = np.where(from_levels, levels, np.nan)
+        confirmed = separate_records(
+            cls.link_det[group], cls.link_rec[group], rec_height, rec_tol, storeys
+        )
         # the register's separate buildings, merged by the segmentation: matched, each
         # judged in its own part
         cls = replace(cls, rec_class=np.where(confirmed, "matched", cls.rec_class))

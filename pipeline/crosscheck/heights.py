@@ -57,6 +57,7 @@ def separate_records(
     link_rec: np.ndarray,
     record_height: np.ndarray,
     tolerance: np.ndarray,
+    storeys: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per record, whether the register itself says it is a building of its own inside a
     merged detection.
@@ -68,6 +69,11 @@ def separate_records(
     a register that splits one building gives its pieces one height, so a record of another
     height is another building, which the segmentation merged with its neighbours. Records
     of equal (or unknown) heights stay unconfirmed: they look exactly like a split register.
+
+    ``storeys``: optional per record, the storey count its height was derived from (NaN when
+    the record gives a height). Two records that both give storeys are apart when the counts
+    differ: a storey count is too vague to compare with a measured height (hence the
+    one-storey tolerance), but two counts of one register compare exactly.
     """
     out = np.zeros(len(record_height), bool)
     if not len(link_det):
@@ -82,6 +88,10 @@ def separate_records(
     hi, hj = record_height[r[i]], record_height[r[j]]
     with np.errstate(invalid="ignore"):
         apart = np.abs(hi - hj) > np.maximum(tolerance[r[i]], tolerance[r[j]])  # NaN: False
+        if storeys is not None:
+            si, sj = storeys[r[i]], storeys[r[j]]
+            both = np.isfinite(si) & np.isfinite(sj)
+            apart = np.where(both, si != sj, apart)
     clash = (i != j) & ~apart
     ok = np.isfinite(record_height[r]) & (np.bincount(i[clash], minlength=len(d)) == 0)
     out[r[ok]] = True
