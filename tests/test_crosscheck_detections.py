@@ -161,15 +161,17 @@ def test_merged_records_measured_in_their_own_part(tmp_path: Path) -> None:
 
 
 def test_one_to_one_record_measured_in_its_own_part(tmp_path: Path) -> None:
-    # the segmentation joined an unrecorded 12 m shed (a third of the detection) to a
-    # recorded 6 m house: the detection's 12 m belongs to the shed, the house's part is 6 m
-    house, shed = box(0, 0, 14, 10), box(14, 0, 7, 10)
+    # the segmentation joined an unrecorded 12 m shed (5 m of 19 m: 26 % of the detection,
+    # under extended_ratio) to a recorded 6 m house: the detection's 12 m belongs to the
+    # shed, the house's part is 6 m
+    house, shed = box(0, 0, 14, 10), box(14, 0, 5, 10)
     nd = _ndsm(tmp_path / "ndsm.tif", [(house, 6.0), (shed, 12.0)])
-    dets = gpd.GeoDataFrame({"id": ["d"], "height": [12.0]}, geometry=[box(0, 0, 21, 10)], crs=CRS)
+    dets = gpd.GeoDataFrame({"id": ["d"], "height": [12.0]}, geometry=[box(0, 0, 19, 10)], crs=CRS)
     recs = gpd.GeoDataFrame({"record_id": ["h"], "record_height": [6.2]}, geometry=[house], crs=CRS)
     assert crosscheck(dets, recs).records["height_mismatch"].tolist() == [True]
     res = crosscheck(dets, recs, ndsm=nd)
     assert res.records["status"].tolist() == ["matched"]
+    assert res.buildings["match"].tolist() == ["matched"]
     assert res.records["measured_height"].tolist() == pytest.approx([6.0])
     assert not res.records["height_mismatch"].any()
     # the detection as a whole still disagrees with the record
@@ -181,6 +183,60 @@ def test_one_to_one_record_measured_in_its_own_part(tmp_path: Path) -> None:
     recs["record_height"] = [np.nan]
     res = crosscheck(dets, recs, ndsm=nd)
     assert res.records["measured_height"].tolist() == pytest.approx([12.0])
+
+
+def test_extended_detection_holds_an_unrecorded_building(tmp_path: Path) -> None:
+    # an unrecorded 12 m building (9 m of 23 m: 39 % of the detection) joined to a recorded
+    # 6 m house: the detection is 'extended', the house's record 'matched' and measured in
+    # its own part alone; the unrecorded part counts as the sample kind 'missing'
+    house, annex = box(0, 0, 14, 10), box(14, 0, 9, 10)
+    nd = _ndsm(tmp_path / "ndsm.tif", [(house, 6.0), (annex, 12.0)])
+    dets = gpd.GeoDataFrame({"id": ["d"], "height": [12.0]}, geometry=[box(0, 0, 23, 10)], crs=CRS)
+    recs = gpd.GeoDataFrame({"record_id": ["h"], "record_height": [6.2]}, geometry=[house], crs=CRS)
+    res = crosscheck(dets, recs, ndsm=nd)
+    assert res.buildings["match"].tolist() == ["extended"]
+    assert res.buildings["record_id"].tolist() == ["h"]
+    assert res.records["status"].tolist() == ["matched"]
+    assert res.records["measured_height"].tolist() == pytest.approx([6.0])
+    # its height includes what the record lacks: no mismatch claimed for the detection, and
+    # no own offset (its centroid moved with the unrecorded part)
+    assert res.buildings["height_mismatch"].tolist() == [False]
+    assert np.isnan(res.buildings["offset_e"].iloc[0])
+    assert res.report.detection_counts.extended == 1
+    assert res.report.ids.detections["extended"] == ["d"]
+    recs["record_height"] = [np.nan]  # without a record height: still its own part
+    assert crosscheck(dets, recs, ndsm=nd).records["measured_height"].tolist() == [6.0]
+    # the same with a record for the annex too is a merged pair; a part another record covers
+    # is not unrecorded
+    both = gpd.GeoDataFrame(
+        {"record_id": ["h", "a"], "record_height": [6.2, 12.0]}, geometry=[house, annex], crs=CRS
+    )
+    assert crosscheck(dets, both).buildings["match"].tolist() == ["merged"]
+    half = gpd.GeoDataFrame(
+        {"record_id": ["h", "a"], "record_height": [6.2, 12.0]},
+        # the annex in a record reaching beyond the detection (45 % inside: not merged)
+        geometry=[house, box(14, -12, 9, 22)],
+        crs=CRS,
+    )
+    assert crosscheck(dets, half).buildings["match"].tolist() == ["matched"]
+    off = crosscheck(dets, recs, params=CrosscheckParams(extended_ratio=None))
+    assert off.buildings["match"].tolist() == ["matched"]  # IoU 0.61
+    # scored against a truth where the annex is an unrecorded building
+    truth = gpd.GeoDataFrame({"id": [1, 2]}, geometry=[house, annex], crs=CRS)
+    disc = tmp_path / "discrepancies.json"
+    disc.write_text(
+        json.dumps(
+            {
+                "crs": CRS,
+                "records_shift_m": [0.0, 0.0],
+                "discrepancies": [
+                    {"record_id": None, "building_ids": [2], "kind": "missing", "offset_m": None}
+                ],
+            }
+        )
+    )
+    miss = score(res, disc, truth)["kinds"]["missing"]
+    assert (miss["tp"], miss["precision"], miss["recall"]) == (1, 1.0, 1.0)
 
 
 def test_split_record_measured_in_its_part(tmp_path: Path) -> None:

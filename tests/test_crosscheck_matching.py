@@ -100,9 +100,16 @@ def _scene(shift=(0.0, 0.0)):
     truth_r.append("missing")
     recs.append(box(1000, 1000))
     truth_r.append("out_of_coverage")
+    # an L-shaped record, a square detection: 35 % of it lies outside the record (the inner
+    # corner filled: an extension the register lacks); the record lies 76 % inside it
     dets.append(box(200, y0, 10, 10))
-    truth_d.append("changed")  # L-shaped record
+    truth_d.append("extended")
     recs.append(shapely.union(box(200, y0, 4, 10), box(200, y0, 16, 3)))
+    truth_r.append("matched")
+    # a record of which the survey sees only 40 % (a partial demolition, a poor detection)
+    dets.append(box(280, y0, 10, 4))
+    truth_d.append("changed")
+    recs.append(box(280, y0, 10, 10))
     truth_r.append("changed")
     # a 100 m2 record seen as its building (IoU 0.8) plus a 6 m2 roof piece cut off by the
     # segmentation: the record is matched, the piece is a part of it, not a second building

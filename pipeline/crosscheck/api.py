@@ -215,8 +215,9 @@ def crosscheck(
         np.maximum(params.height_tolerance_m, params.height_tolerance_ratio * det_rec_h),
         det_tol,
     )
-    # a part of a building (an annex, a rooftop structure) need not reach its record height
-    det_tol[cls.det_class == "part"] = np.inf
+    # a part of a building (an annex, a rooftop structure) need not reach its record height,
+    # an extended detection's height includes what its record lacks
+    det_tol[np.isin(cls.det_class, ("part", "extended"))] = np.inf
     # one-to-one: a multi-level roof whose LoD1.2 height lies between two levels supports
     # either level (level_range); the reading closest to the record is compared
     det_measured = np.where(
@@ -237,7 +238,11 @@ def crosscheck(
         w_m = weighted_mean_by(cls.link_rec, det_height[cls.link_det], cls.link_inter_m2, n_rec)
         measured = np.where(split, w_m, measured)
     if part_h is not None:
-        measured = _part_measured(measured, rec_height, cls.rec_class, part_h, own_part=confirmed)
+        # the record of an extended detection is measured in its own part alone, like the
+        # register's separate buildings in a merged detection
+        own_part = confirmed.copy()
+        own_part[dp[cls.det_class == "extended"]] = True
+        measured = _part_measured(measured, rec_height, cls.rec_class, part_h, own_part=own_part)
     rec_delta, rec_mismatch = compare_heights(measured, rec_height, rec_tol)
 
     # --- outputs ----------------------------------------------------------------------

@@ -12,6 +12,10 @@ Classes (see docs/crosscheck.md):
   displacement >= ``offset_min_m``, the outlines agree once shifted by it, and the shift
   removes at least ``offset_explained_ratio`` of the disagreement 1 - IoU), or
   ``changed`` (overlapping but the outlines disagree even once shifted).
+- ``extended``: a 1:1 detection (``matched`` or ``changed``) with at least
+  ``extended_ratio`` of its area (and ``extended_min_m2``) outside its record: it holds a
+  building or an extension the register lacks, joined to the recorded building (by the
+  segmentation or in reality); its record is ``matched`` when it lies mostly inside it.
 - ``part``: a detection left over that lies mostly inside a record of a 1:1 pair or of a
   merged group (a piece of that building: an annex, a rooftop structure or a segmentation
   fragment, not a building the register lacks).
@@ -55,6 +59,26 @@ class Classification:
     link_det: np.ndarray
     link_rec: np.ndarray
     link_inter_m2: np.ndarray
+
+
+def outside_records(
+    detections: np.ndarray, records: np.ndarray, ov: Overlaps, buffer_m: float
+) -> np.ndarray:
+    """Per detection, its part outside every record it overlaps (``ov``), each record grown
+    by ``buffer_m`` (working CRS, metres; records with the drift removed)."""
+    out = np.asarray(detections, dtype=object).copy()
+    if not len(ov):
+        return out
+    order = np.argsort(ov.det, kind="stable")
+    d, r = ov.det[order], ov.rec[order]
+    start = np.searchsorted(d, d)
+    rank = np.arange(len(d)) - start
+    grown = shapely.buffer(records[r], buffer_m)
+    # loop over the position within a detection's overlaps (a handful), not over detections
+    for k in range(int(rank.max()) + 1):
+        at = rank == k
+        out[d[at]] = shapely.difference(out[d[at]], grown[at])
+    return out
 
 
 def _partner_by_largest(
@@ -145,8 +169,22 @@ def classify(
     is_offset = (dist >= params.offset_min_m) & (iou_shifted >= thr) & explained
     is_matched = ~is_offset & (one.iou >= thr)
     cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
-    det_class[one.det] = cls
-    rec_class[one.rec] = cls
+    ext = np.zeros(len(one), bool)
+    if params.extended_ratio is not None:
+        cand = np.flatnonzero(cls != "offset")
+        det_c = one.det[cand]
+        # the part no record covers: the rest may lie in another record (a register merge)
+        near = ov.subset(np.isin(ov.det, det_c))
+        outside = shapely.area(
+            outside_records(detections, records, near, params.extended_buffer_m)[det_c]
+        )
+        ext[cand] = (outside >= params.extended_ratio * a_det[det_c]) & (
+            outside >= params.extended_min_m2
+        )
+    det_class[one.det] = np.where(ext, "extended", cls)
+    # the record's building is found when the record lies mostly inside the detection
+    rec_found = ext & (one.rec_ratio >= params.contain_ratio)
+    rec_class[one.rec] = np.where(rec_found, "matched", cls)
 
     # parts: detections left over that lie mostly inside a record another detection already
     # accounts for (1:1 or merged): pieces of that building, not unrecorded buildings
@@ -179,6 +217,8 @@ def classify(
 
     offset_e = np.full(n_det, np.nan)
     offset_n = np.full(n_det, np.nan)
+    # an extended detection's centroid moved with the unrecorded part: no own offset
+    own[ext] = np.nan
     offset_e[one.det], offset_n[one.det] = own[:, 0], own[:, 1]
     rec_off_e = np.full(n_rec, np.nan)
     rec_off_n = np.full(n_rec, np.nan)

@@ -5,7 +5,9 @@ The sample names errors from the register's side, the cross-check from the surve
 ============== ============================================ ==============================
 sample kind    meaning (sample)                             predicted as
 ============== ============================================ ==============================
-missing        building without a record                    detection ``new``
+missing        building without a record                    detection ``new`` (or the
+                                                            unrecorded part of an
+                                                            ``extended`` one)
 demolished     record over empty ground                     record ``missing``
 offset         record moved 1-3 m                           record ``offset``
 wrong_height   record height off by > 3.5 m                 record ``height_mismatch``
@@ -34,6 +36,7 @@ import numpy as np
 import shapely
 
 from pipeline.crosscheck.api import CrosscheckResult
+from pipeline.crosscheck.classify import outside_records
 from pipeline.crosscheck.matching import overlaps
 from pipeline.crosscheck.report import CrosscheckReport
 
@@ -78,6 +81,21 @@ def truth_links(detections: gpd.GeoDataFrame, truth: gpd.GeoDataFrame) -> dict[s
     t_ids = truth["id"].astype(str).to_numpy()
     # det_ratio > 0.5 leaves at most one truth building per detection
     return dict(zip(d_ids[det].tolist(), t_ids[rec].tolist(), strict=True))
+
+
+def unrecorded_parts(result: CrosscheckResult) -> gpd.GeoDataFrame:
+    """The parts of the ``extended`` detections outside every record (``id`` = detection id;
+    working CRS), as :func:`pipeline.crosscheck.classify.outside_records` measured them."""
+    b = result.buildings
+    ext = b[b["match"] == "extended"]
+    rec_geoms = np.asarray(result.records.geometry.to_numpy(), dtype=object)
+    d = result.report.drift
+    if d.applied and d.estimated:
+        rec_geoms = unshifted(rec_geoms, (d.east_m, d.north_m))
+    det_geoms = np.asarray(ext.geometry.to_numpy(), dtype=object)
+    ov = overlaps(det_geoms, rec_geoms)
+    parts = outside_records(det_geoms, rec_geoms, ov, result.report.params.extended_buffer_m)
+    return gpd.GeoDataFrame({"id": ext["id"].to_numpy()}, geometry=parts, crs=b.crs)
 
 
 def load_result(out_dir: str | Path) -> CrosscheckResult:
@@ -136,6 +154,8 @@ def score(
             pred = set(ids.detections[cls])
             if link is not None:
                 pred = {link.get(d, f"det:{d}") for d in pred}
+                # an extended detection claims the building its unrecorded part lies on
+                pred |= set(truth_links(unrecorded_parts(result), tb).values())
         else:
             pred = set(ids.records[cls])
         out["kinds"][kind] = _pr(pred, true)

@@ -89,6 +89,30 @@ class CrosscheckParams(BaseModel):
             "every detection."
         ),
     )
+    extended_ratio: float | None = Field(
+        0.3,
+        gt=0,
+        lt=1,
+        description=(
+            "A 1:1 detection (matched or changed) with at least this share of its area outside "
+            "its record (beyond extended_buffer_m) is 'extended': it holds a building or an "
+            "extension the register lacks, joined to the recorded one; its record is "
+            "'matched' when it lies at least contain_ratio inside it. None: off."
+        ),
+    )
+    extended_min_m2: float = Field(
+        20.0,
+        ge=0,
+        description="... and that outside part covers at least this many m2.",
+    )
+    extended_buffer_m: float = Field(
+        0.5,
+        ge=0,
+        description=(
+            "The record is grown by this much (m) before measuring the part outside it, so "
+            "outline noise along its edges does not count."
+        ),
+    )
     offset_min_m: float = Field(
         0.8,
         ge=0,

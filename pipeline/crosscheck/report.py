@@ -10,10 +10,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
 from pipeline.io.atomic import write_bytes_atomic
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 #: Classes of a detected building.
-DetectionClass = Literal["matched", "offset", "changed", "split", "merged", "part", "new"]
+DetectionClass = Literal[
+    "matched", "offset", "changed", "extended", "split", "merged", "part", "new"
+]
 #: Classes (status) of a record.
 RecordClass = Literal[
     "matched", "offset", "changed", "split", "merged", "missing", "out_of_coverage"
@@ -56,6 +58,7 @@ class DetectionCounts(_Model):
     matched: int = 0
     offset: int = 0
     changed: int = 0
+    extended: int = 0
     split: int = 0
     merged: int = 0
     part: int = 0
@@ -115,7 +118,7 @@ class ClassIds(_Model):
 class CrosscheckReport(_Model):
     """Contents of ``reports/crosscheck.json``."""
 
-    schema_version: Literal[1] = SCHEMA_VERSION
+    schema_version: Literal[2] = SCHEMA_VERSION
     working_crs: str
     detections: int = Field(ge=0)
     records_total: int = Field(ge=0)
@@ -140,6 +143,7 @@ class CrosscheckReport(_Model):
         )
         return (
             f"crosscheck: {d.matched} matched, {d.offset} offset, {d.changed} changed, "
+            f"{d.extended} extended, "
             f"{r.split} records split, {d.merged} detections merged, {d.part} parts, {d.new} new, "
             f"{r.missing} missing, {r.out_of_coverage} out of coverage, "
             f"{self.heights.mismatched}/{self.heights.compared} height mismatches; {drift}"
