@@ -185,6 +185,16 @@ def test_one_to_one_record_measured_in_its_own_part(tmp_path: Path) -> None:
     assert res.records["measured_height"].tolist() == pytest.approx([12.0])
 
 
+def _unrecorded(folder: Path, building_id: int) -> Path:
+    """A sample's discrepancy list with one building lacking a record (kind ``missing``)."""
+    disc = folder / "discrepancies.json"
+    entry = {"record_id": None, "building_ids": [building_id], "kind": "missing", "offset_m": None}
+    disc.write_text(
+        json.dumps({"crs": CRS, "records_shift_m": [0.0, 0.0], "discrepancies": [entry]})
+    )
+    return disc
+
+
 def test_extended_detection_holds_an_unrecorded_building(tmp_path: Path) -> None:
     # an unrecorded 12 m building (9 m of 23 m: 39 % of the detection) joined to a recorded
     # 6 m house: the detection is 'extended', the house's record 'matched' and measured in
@@ -223,19 +233,7 @@ def test_extended_detection_holds_an_unrecorded_building(tmp_path: Path) -> None
     assert off.buildings["match"].tolist() == ["matched"]  # IoU 0.61
     # scored against a truth where the annex is an unrecorded building
     truth = gpd.GeoDataFrame({"id": [1, 2]}, geometry=[house, annex], crs=CRS)
-    disc = tmp_path / "discrepancies.json"
-    disc.write_text(
-        json.dumps(
-            {
-                "crs": CRS,
-                "records_shift_m": [0.0, 0.0],
-                "discrepancies": [
-                    {"record_id": None, "building_ids": [2], "kind": "missing", "offset_m": None}
-                ],
-            }
-        )
-    )
-    miss = score(res, disc, truth)["kinds"]["missing"]
+    miss = score(res, _unrecorded(tmp_path, 2), truth)["kinds"]["missing"]
     assert (miss["tp"], miss["precision"], miss["recall"]) == (1, 1.0, 1.0)
 
 
@@ -310,18 +308,7 @@ def test_score_and_diagnose_with_own_detections(tmp_path: Path) -> None:
     dets = gpd.GeoDataFrame(
         {"id": [f"d{i}" for i in range(7)], "height": 8.0}, geometry=det_geoms, crs=CRS
     )
-    disc = tmp_path / "discrepancies.json"
-    disc.write_text(
-        json.dumps(
-            {
-                "crs": CRS,
-                "records_shift_m": [0.0, 0.0],
-                "discrepancies": [
-                    {"record_id": None, "building_ids": [6], "kind": "missing", "offset_m": None},
-                ],
-            }  # fmt: skip
-        )
-    )
+    disc = _unrecorded(tmp_path, 6)
     assert truth_links(dets, truth) == {f"d{i}": str(i + 1) for i in range(4)} | {"d4": "6"}
     res = crosscheck(dets, recs)
     s = score(res, disc, truth)
