@@ -171,7 +171,14 @@ def classify(
     cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
     ext = np.zeros(len(one), bool)
     if params.extended_ratio is not None:
-        cand = np.flatnonzero(cls != "offset")
+        # the part outside its own record bounds the part outside every record: only pairs
+        # where it is large enough need the geometry
+        rough = a_det[one.det] - one.inter_m2
+        cand = np.flatnonzero(
+            (cls != "offset")
+            & (rough >= params.extended_ratio * a_det[one.det])
+            & (rough >= params.extended_min_m2)
+        )
         det_c = one.det[cand]
         # the part no record covers: the rest may lie in another record (a register merge)
         near = ov.subset(np.isin(ov.det, det_c))
