@@ -214,6 +214,11 @@ def test_extended_detection_holds_an_unrecorded_building(tmp_path: Path) -> None
     assert np.isnan(res.buildings["offset_e"].iloc[0])
     assert res.report.detection_counts.extended == 1
     assert res.report.ids.detections["extended"] == ["d"]
+    # the unrecorded part: the annex beyond the house grown by 0.5 m, 8.5 x 10 m
+    u = res.unrecorded
+    assert u[["detection_id", "match"]].values.tolist() == [["d", "extended"]]
+    assert u["area_m2"].tolist() == pytest.approx([85.0])
+    assert shapely.equals(u.geometry.iloc[0], box(14.5, 0, 8.5, 10))
     recs["record_height"] = [np.nan]  # without a record height: still its own part
     assert crosscheck(dets, recs, ndsm=nd).records["measured_height"].tolist() == [6.0]
     # the same with a record for the annex too is a merged pair; a part another record covers

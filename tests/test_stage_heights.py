@@ -88,6 +88,13 @@ def test_crosscheck_stage_after_heights(sample, tmp_path: Path) -> None:
     # Buildings the records lack (injected "missing") come out as `new`, with true outlines.
     assert {f"t{b}" for b in missing_truth} <= new
     assert sum(report["detection_counts"].values()) >= len(buildings)
+    # ... and make the layer of what no record covers, with the whole footprints of the new
+    unrecorded = read_layer(res.out_dir / "buildings.gpkg", "unrecorded")
+    assert set(unrecorded["match"]) <= {"new", "extended"}
+    got = unrecorded[unrecorded["match"] == "new"].set_index("detection_id")
+    assert set(got.index) == new
+    want = buildings.set_index("id").loc[sorted(new)].geometry.area
+    np.testing.assert_allclose(got.loc[sorted(new), "area_m2"], want, rtol=1e-9)
 
 
 def test_full_chain_to_twin_tiles(sample, tmp_path: Path) -> None:

@@ -11,7 +11,7 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from pipeline.crosscheck.classify import Classification, classify
+from pipeline.crosscheck.classify import Classification, classify, outside_records
 from pipeline.crosscheck.coverage import coverage_from_raster, covered_ratio
 from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.heights import (
@@ -22,7 +22,7 @@ from pipeline.crosscheck.heights import (
     separate_records,
     weighted_mean_by,
 )
-from pipeline.crosscheck.matching import overlaps
+from pipeline.crosscheck.matching import Overlaps, overlaps
 from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
 from pipeline.crosscheck.records import RecordSet
 from pipeline.crosscheck.report import (
@@ -59,11 +59,16 @@ class CrosscheckResult:
         ``offset_e``, ``offset_n``, ``covered_ratio``.
     report:
         The ``reports/crosscheck.json`` model.
+    unrecorded:
+        What the survey shows and no record covers (working CRS): every ``new`` detection
+        whole, and the part of every ``extended`` detection outside every record; columns
+        ``detection_id``, ``match`` and ``area_m2``.
     """
 
     buildings: gpd.GeoDataFrame
     records: gpd.GeoDataFrame
     report: CrosscheckReport
+    unrecorded: gpd.GeoDataFrame
 
 
 def _detection_arrays(detections: gpd.GeoDataFrame, warnings: list[str]) -> tuple:
@@ -301,7 +306,39 @@ def crosscheck(
         mapping=mapping,
         warnings=warnings,
     )
-    return CrosscheckResult(buildings=buildings, records=out_records, report=report)
+    return CrosscheckResult(
+        buildings=buildings,
+        records=out_records,
+        report=report,
+        unrecorded=_unrecorded(cls, det_ids, det_geoms, rec_work, ov, crs, params),
+    )
+
+
+def _unrecorded(
+    cls: Classification,
+    det_ids: np.ndarray,
+    det_geoms: np.ndarray,
+    rec_work: np.ndarray,
+    ov: Overlaps,
+    crs: CRS,
+    params: CrosscheckParams,
+) -> gpd.GeoDataFrame:
+    """``new`` detections whole and the parts of ``extended`` ones outside every record."""
+    new = np.flatnonzero(cls.det_class == "new")
+    ext = np.flatnonzero(cls.det_class == "extended")
+    near = ov.subset(np.isin(ov.det, ext))
+    ext_parts = outside_records(det_geoms, rec_work, near, params.extended_buffer_m)[ext]
+    idx = np.concatenate([new, ext])
+    geoms = np.concatenate([det_geoms[new], ext_parts])
+    return gpd.GeoDataFrame(
+        {
+            "detection_id": pd.array(det_ids[idx].astype(str), dtype="string"),
+            "match": cls.det_class[idx].astype(str),
+            "area_m2": shapely.area(geoms),
+        },
+        geometry=geoms,
+        crs=crs,
+    )
 
 
 #: Record classes whose records are also measured in their own part of their detection.

@@ -7,7 +7,8 @@ sample kind    meaning (sample)                             predicted as
 ============== ============================================ ==============================
 missing        building without a record                    detection ``new`` (or the
                                                             unrecorded part of an
-                                                            ``extended`` one)
+                                                            ``extended`` one: the
+                                                            ``unrecorded`` layer)
 demolished     record over empty ground                     record ``missing``
 offset         record moved 1-3 m                           record ``offset``
 wrong_height   record height off by > 3.5 m                 record ``height_mismatch``
@@ -36,7 +37,6 @@ import numpy as np
 import shapely
 
 from pipeline.crosscheck.api import CrosscheckResult
-from pipeline.crosscheck.classify import outside_records
 from pipeline.crosscheck.matching import overlaps
 from pipeline.crosscheck.report import CrosscheckReport
 
@@ -83,21 +83,6 @@ def truth_links(detections: gpd.GeoDataFrame, truth: gpd.GeoDataFrame) -> dict[s
     return dict(zip(d_ids[det].tolist(), t_ids[rec].tolist(), strict=True))
 
 
-def unrecorded_parts(result: CrosscheckResult) -> gpd.GeoDataFrame:
-    """The parts of the ``extended`` detections outside every record (``id`` = detection id;
-    working CRS), as :func:`pipeline.crosscheck.classify.outside_records` measured them."""
-    b = result.buildings
-    ext = b[b["match"] == "extended"]
-    rec_geoms = np.asarray(result.records.geometry.to_numpy(), dtype=object)
-    d = result.report.drift
-    if d.applied and d.estimated:
-        rec_geoms = unshifted(rec_geoms, (d.east_m, d.north_m))
-    det_geoms = np.asarray(ext.geometry.to_numpy(), dtype=object)
-    ov = overlaps(det_geoms, rec_geoms)
-    parts = outside_records(det_geoms, rec_geoms, ov, result.report.params.extended_buffer_m)
-    return gpd.GeoDataFrame({"id": ext["id"].to_numpy()}, geometry=parts, crs=b.crs)
-
-
 def load_result(out_dir: str | Path) -> CrosscheckResult:
     """The cross-check of a pipeline run: ``buildings.gpkg`` layers and the report."""
     out_dir = Path(out_dir)
@@ -107,7 +92,10 @@ def load_result(out_dir: str | Path) -> CrosscheckResult:
     gpkg = out_dir / "buildings.gpkg"
     buildings = gpd.read_file(gpkg, layer="buildings")
     records = gpd.read_file(gpkg, layer="records")
-    return CrosscheckResult(buildings=buildings, records=records, report=report)
+    unrecorded = gpd.read_file(gpkg, layer="unrecorded")
+    return CrosscheckResult(
+        buildings=buildings, records=records, report=report, unrecorded=unrecorded
+    )
 
 
 def score(
@@ -155,7 +143,9 @@ def score(
             if link is not None:
                 pred = {link.get(d, f"det:{d}") for d in pred}
                 # an extended detection claims the building its unrecorded part lies on
-                pred |= set(truth_links(unrecorded_parts(result), tb).values())
+                u = result.unrecorded
+                parts = u[u["match"] == "extended"].rename(columns={"detection_id": "id"})
+                pred |= set(truth_links(parts, tb).values())
         else:
             pred = set(ids.records[cls])
         out["kinds"][kind] = _pr(pred, true)

@@ -4,9 +4,9 @@ One task for the whole survey (matching is vectorised with an STRtree: 100,000 x
 10-20 s). It reads the ``buildings`` layer (with heights), the records (``inputs.records``
 with ``inputs.records_mapping``), the DSM's valid area as coverage and the nDSM (merged
 records are also measured in their own part), and writes the final ``buildings.gpkg``
-(layers ``buildings`` with match columns and ``records`` with each record's status) and
-``reports/crosscheck.json``. Without records the buildings are
-published unchanged and no report is written.
+(layers ``buildings`` with match columns, ``records`` with each record's status and
+``unrecorded``: what no record covers) and ``reports/crosscheck.json``. Without records the
+buildings are published unchanged and no report is written.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def crosscheck_task(
         ndsm=ndsm,
     )
     write_gpkg(
-        {"buildings": result.buildings, "records": result.records},
+        {"buildings": result.buildings, "records": result.records, "unrecorded": result.unrecorded},
         out_path,
     )
     write_report(result.report, report_path)
