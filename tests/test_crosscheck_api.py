@@ -25,6 +25,7 @@ from pipeline.crosscheck import (
 from pipeline.crosscheck.coverage import coverage_from_raster
 from pipeline.crosscheck.evaluate import score
 from pipeline.errors import CRSError, InputDataError, UserInputError
+from pipeline.io.vector import read_layer, write_gpkg
 
 CRS = "EPSG:32633"
 X0, Y0 = 500_000.0, 5_000_000.0
@@ -86,6 +87,12 @@ def test_outputs_and_report(tmp_path: Path) -> None:
     schema = CrosscheckReport.model_json_schema(mode="serialization")
     jsonschema.validate(json.loads(out.read_text()), schema)
     assert not list((tmp_path / "reports").glob(".*tmp*"))
+    # every building recorded: the unrecorded layer is empty, and still written and read back
+    assert len(res.unrecorded) == 0
+    gpkg = tmp_path / "buildings.gpkg"
+    write_gpkg({"buildings": b, "records": res.records, "unrecorded": res.unrecorded}, gpkg)
+    empty = read_layer(gpkg, "unrecorded")
+    assert len(empty) == 0 and {"detection_id", "match", "area_m2"} <= set(empty.columns)
 
 
 def test_multi_level_roof_agrees_with_either_level_around_its_height() -> None:

@@ -11,7 +11,7 @@ import pandas as pd
 import shapely
 from pyproj import CRS
 
-from pipeline.crosscheck.classify import Classification, classify, outside_records
+from pipeline.crosscheck.classify import Classification, classify
 from pipeline.crosscheck.coverage import coverage_from_raster, covered_ratio
 from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.heights import (
@@ -22,7 +22,7 @@ from pipeline.crosscheck.heights import (
     separate_records,
     weighted_mean_by,
 )
-from pipeline.crosscheck.matching import Overlaps, overlaps
+from pipeline.crosscheck.matching import overlaps
 from pipeline.crosscheck.params import CrosscheckParams, RecordsMapping
 from pipeline.crosscheck.records import RecordSet
 from pipeline.crosscheck.report import (
@@ -310,26 +310,18 @@ def crosscheck(
         buildings=buildings,
         records=out_records,
         report=report,
-        unrecorded=_unrecorded(cls, det_ids, det_geoms, rec_work, ov, crs, params),
+        unrecorded=_unrecorded(cls, det_ids, det_geoms, crs),
     )
 
 
 def _unrecorded(
-    cls: Classification,
-    det_ids: np.ndarray,
-    det_geoms: np.ndarray,
-    rec_work: np.ndarray,
-    ov: Overlaps,
-    crs: CRS,
-    params: CrosscheckParams,
+    cls: Classification, det_ids: np.ndarray, det_geoms: np.ndarray, crs: CRS
 ) -> gpd.GeoDataFrame:
     """``new`` detections whole and the parts of ``extended`` ones outside every record."""
     new = np.flatnonzero(cls.det_class == "new")
     ext = np.flatnonzero(cls.det_class == "extended")
-    near = ov.subset(np.isin(ov.det, ext))
-    ext_parts = outside_records(det_geoms, rec_work, near, params.extended_buffer_m)[ext]
     idx = np.concatenate([new, ext])
-    geoms = np.concatenate([det_geoms[new], ext_parts])
+    geoms = np.concatenate([det_geoms[new], cls.det_unrecorded[ext]])
     return gpd.GeoDataFrame(
         {
             "detection_id": pd.array(det_ids[idx].astype(str), dtype="string"),

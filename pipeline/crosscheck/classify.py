@@ -44,6 +44,7 @@ class Classification:
     ``*_partner`` is the index of the partner with the largest intersection (-1: none);
     ``pairs`` are the (det, rec, inter_m2) links that define the classes (all groups).
     Offsets are record minus detection centroid, metres, NaN outside 1:1 pairs.
+    ``det_unrecorded``: an ``extended`` detection's part outside every record, else None.
     """
 
     det_class: np.ndarray
@@ -59,6 +60,7 @@ class Classification:
     link_det: np.ndarray
     link_rec: np.ndarray
     link_inter_m2: np.ndarray
+    det_unrecorded: np.ndarray
 
 
 def outside_records(
@@ -170,6 +172,7 @@ def classify(
     is_matched = ~is_offset & (one.iou >= thr)
     cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
     ext = np.zeros(len(one), bool)
+    det_unrecorded = np.full(n_det, None, dtype=object)
     if params.extended_ratio is not None:
         # the part outside its own record bounds the part outside every record: only pairs
         # where it is large enough need the geometry
@@ -182,12 +185,13 @@ def classify(
         det_c = one.det[cand]
         # the part no record covers: the rest may lie in another record (a register merge)
         near = ov.subset(np.isin(ov.det, det_c))
-        outside = shapely.area(
-            outside_records(detections, records, near, params.extended_buffer_m)[det_c]
-        )
-        ext[cand] = (outside >= params.extended_ratio * a_det[det_c]) & (
+        parts = outside_records(detections, records, near, params.extended_buffer_m)[det_c]
+        outside = shapely.area(parts)
+        keep = (outside >= params.extended_ratio * a_det[det_c]) & (
             outside >= params.extended_min_m2
         )
+        ext[cand] = keep
+        det_unrecorded[det_c[keep]] = parts[keep]
     det_class[one.det] = np.where(ext, "extended", cls)
     # the record's building is found when the record lies mostly inside the detection
     rec_found = ext & (one.rec_ratio >= params.contain_ratio)
@@ -244,4 +248,5 @@ def classify(
         link_det=link_det,
         link_rec=link_rec,
         link_inter_m2=link_inter,
+        det_unrecorded=det_unrecorded,
     )

@@ -94,10 +94,10 @@ class CrosscheckParams(BaseModel):
         gt=0,
         lt=1,
         description=(
-            "A 1:1 detection (matched or changed) with at least this share of its area outside "
-            "its record (beyond extended_buffer_m) is 'extended': it holds a building or an "
-            "extension the register lacks, joined to the recorded one; its record is "
-            "'matched' when it lies at least contain_ratio inside it. None: off."
+            "A 1:1 detection (matched or changed) with at least this share of its area "
+            "outside every record (each grown by extended_buffer_m) is 'extended': it holds a "
+            "building or an extension the register lacks, joined to the recorded one; its "
+            "record is 'matched' when it lies at least contain_ratio inside it. None: off."
         ),
     )
     extended_min_m2: float = Field(

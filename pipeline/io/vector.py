@@ -60,7 +60,8 @@ def encode_nested(frame: gpd.GeoDataFrame) -> gpd.GeoDataFrame:
     """
     out = frame.copy()
     for col in out.columns:
-        if col == out.geometry.name:
+        # lists and dicts live only in object columns (an empty string column maps to strings)
+        if col == out.geometry.name or out[col].dtype != object:
             continue
         nested = out[col].map(lambda v: isinstance(v, list | tuple | dict))
         if nested.any():
