@@ -182,3 +182,29 @@ def test_empty_input() -> None:
     table = measure_buildings(gpd.GeoDataFrame({"id": []}, geometry=[]), dsm, dsm, t)
     assert len(table) == 0 and list(table.columns) == list(COLUMNS)
     assert isinstance(table, pd.DataFrame)
+
+
+@pytest.mark.parametrize(("rise_m", "tall_rule", "want"), [
+    (9.0, True, "multi-level"),  # a 9 m2 tower 9 m above the deck: a level of its own
+    (9.0, False, "flat"),  # ... below min_level_area_m2 without the rule
+    (2.0, True, "flat"),  # a rooftop unit of the same size, one storey or less: not a level
+])  # fmt: skip
+def test_small_level_counts_when_far_from_the_others(rise_m, tall_rule, want) -> None:
+    from rasterio.transform import from_origin
+
+    gsd = 0.1
+    t = from_origin(0.0, 30.0, gsd, gsd)
+    rng = np.random.default_rng(0)
+    dtm = np.full((300, 300), 50.0, np.float32)
+    dsm = dtm + rng.normal(0.0, 0.02, dtm.shape).astype(np.float32)
+    # a flat 12 x 10 m building 6 m tall; its east end 3 x 3 m rises by rise_m
+    dsm[100:200, 100:220] += 6.0
+    dsm[130:160, 190:220] += rise_m
+    gdf = gpd.GeoDataFrame({"id": ["b"]}, geometry=[shapely.box(10.0, 10.0, 22.0, 20.0)])
+    params = HeightsParams(plane_backend="numpy", tall_level_step_m=4.5 if tall_rule else None)
+    row = measure_buildings(gdf, dsm, dtm, t, params=params).iloc[0]
+    assert row.roof_type == want
+    if want == "multi-level":
+        parts = row.roof_parts
+        assert [round(p["height"]) for p in parts] == [6, 15]
+        assert parts[1]["area_m2"] == pytest.approx(9.0, rel=0.1)

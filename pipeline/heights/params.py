@@ -85,6 +85,13 @@ class HeightsParams(BaseModel):
         1.5, gt=0.0, description="Flat parts this much apart in height are separate levels."
     )
     min_level_area_m2: float = Field(12.0, gt=0.0, description="Smallest roof part (level).")
+    tall_level_step_m: float | None = Field(
+        4.5,
+        gt=0.0,
+        description="A smaller flat part (down to min_plane_area_m2) is a level too when it "
+        "lies this far (m) from every level of min_level_area_m2: no rooftop unit or stair "
+        "house (about one storey) stands that tall. None: off.",
+    )
     gable_outline_fraction: float = Field(
         0.04,
         ge=0.0,

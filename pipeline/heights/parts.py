@@ -50,9 +50,15 @@ def roof_parts(
     nearest = np.argmin(np.abs(np.where(valid, dsm, 0.0)[..., None] - lv), axis=-1) + 1
     assign = np.where(valid, nearest, 0).astype(np.int32)
     # Drop specks (rooftop units, noise) smaller than a level, then give every footprint cell
-    # the label of its nearest kept cell.
-    min_px = max(1, int(round(params.min_level_area_m2 / (gsd * gsd))))
+    # the label of its nearest kept cell. A level far from all others (tall_level_step_m) may
+    # be as small as a plane: a tower, not a rooftop unit (as in the roof classification).
+    min_area = np.full(len(lv), params.min_level_area_m2)
+    if params.tall_level_step_m is not None and len(lv) > 1:
+        gap = np.abs(lv[:, None] - lv[None, :]) + np.diag(np.full(len(lv), np.inf))
+        tall = gap.min(axis=1) >= params.tall_level_step_m
+        min_area[tall] = min(params.min_plane_area_m2, params.min_level_area_m2)
     for k in range(1, len(lv) + 1):
+        min_px = max(1, int(round(min_area[k - 1] / (gsd * gsd))))
         comp, n = ndimage.label(assign == k)
         if n:
             sizes = np.bincount(comp.ravel())

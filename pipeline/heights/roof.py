@@ -11,7 +11,8 @@ Classification (``classify_roof``), with ``flat`` = slope below ``flat_slope_deg
 
 * no plane explains ``vegetation_inlier_fraction`` of the points -> ``complex``;
 * only flat planes -> their heights clustered into levels ``level_step_m`` apart; levels of at
-  least ``min_level_area_m2`` count: one -> ``flat``, more -> ``multi-level``;
+  least ``min_level_area_m2`` count, smaller ones when ``tall_level_step_m`` from all of
+  those: one -> ``flat``, more -> ``multi-level``;
 * flat and pitched planes both covering > 25 % of the plane area -> ``complex``;
 * one pitched plane holding ``shed_plane_fraction`` of the pitched area -> ``shed``;
 * otherwise ``gable`` when more than ``gable_outline_fraction`` of the outline band is above
@@ -226,10 +227,15 @@ def _levels(flat: list[Plane], params: HeightsParams) -> list[float]:
             groups[-1].append(p)
         else:
             groups.append([p])
-    levels = []
-    for g in groups:
-        area = sum(p.area_m2 for p in g)
-        if area >= params.min_level_area_m2:
-            w = np.array([p.area_m2 for p in g])
-            levels.append(float(np.average([p.z_median for p in g], weights=w)))
-    return levels
+    area = np.array([sum(p.area_m2 for p in g) for g in groups])
+    z = np.array(
+        [np.average([p.z_median for p in g], weights=[p.area_m2 for p in g]) for g in groups]
+    )
+    big = area >= params.min_level_area_m2
+    keep = big.copy()
+    if params.tall_level_step_m is not None and big.any():
+        # a small part far above or below every large level is a tower or a low wing, not a
+        # rooftop unit (planes below min_plane_area_m2 never reach here)
+        gap = np.abs(z[:, None] - z[None, big]).min(axis=1)
+        keep |= gap >= params.tall_level_step_m
+    return [float(v) for v in z[keep]]
