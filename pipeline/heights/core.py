@@ -291,6 +291,7 @@ def measure_buildings(
             r1, c1 = int(rows_all[sl].max()) + 1, int(cols_all[sl].max()) + 1
             parts_out[i] = roof_parts(
                 labels[r0:r1, c0:c1] == i + 1, dsm[r0:r1, c0:c1], rs.levels,
+                min_area_m2=rs.level_min_area_m2,
                 transform=transform * Affine.translation(c0, r0), footprint=geoms[i],
                 ground_z=float(ground_z[i]), params=params,
             )  # fmt: skip

@@ -16,6 +16,7 @@ def roof_parts(
     dsm: np.ndarray,
     levels: list[float],
     *,
+    min_area_m2: list[float] | None = None,
     transform: Affine,
     footprint: shapely.Geometry,
     ground_z: float,
@@ -31,6 +32,9 @@ def roof_parts(
         DSM window (metres, NaN = nodata), same shape.
     levels:
         Absolute z (metres) of the roof levels, ascending.
+    min_area_m2:
+        Per level, the smallest piece (m2) kept (``RoofShape.level_min_area_m2``); default
+        ``params.min_level_area_m2`` for every level.
     transform:
         Affine of the window (working CRS).
     footprint:
@@ -49,16 +53,12 @@ def roof_parts(
     lv = np.asarray(levels, dtype=np.float64)
     nearest = np.argmin(np.abs(np.where(valid, dsm, 0.0)[..., None] - lv), axis=-1) + 1
     assign = np.where(valid, nearest, 0).astype(np.int32)
-    # Drop specks (rooftop units, noise) smaller than a level, then give every footprint cell
-    # the label of its nearest kept cell. A level far from all others (tall_level_step_m) may
-    # be as small as a plane: a tower, not a rooftop unit (as in the roof classification).
-    min_area = np.full(len(lv), params.min_level_area_m2)
-    if params.tall_level_step_m is not None and len(lv) > 1:
-        gap = np.abs(lv[:, None] - lv[None, :]) + np.diag(np.full(len(lv), np.inf))
-        tall = gap.min(axis=1) >= params.tall_level_step_m
-        min_area[tall] = min(params.min_plane_area_m2, params.min_level_area_m2)
+    # Drop specks (rooftop units, noise) smaller than their level counts with, then give every
+    # footprint cell the label of its nearest kept cell.
+    if min_area_m2 is None:
+        min_area_m2 = [params.min_level_area_m2] * len(lv)
     for k in range(1, len(lv) + 1):
-        min_px = max(1, int(round(min_area[k - 1] / (gsd * gsd))))
+        min_px = max(1, int(round(min_area_m2[k - 1] / (gsd * gsd))))
         comp, n = ndimage.label(assign == k)
         if n:
             sizes = np.bincount(comp.ravel())

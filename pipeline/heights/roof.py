@@ -59,6 +59,9 @@ class RoofShape:
     roof_type: str
     planes: list[Plane] = field(default_factory=list)
     levels: list[float] = field(default_factory=list)  # absolute z of flat levels, ascending
+    # per level, the smallest area it counts with (m2): min_level_area_m2, or
+    # min_plane_area_m2 for a level far from every full-size one (tall_level_step_m)
+    level_min_area_m2: list[float] = field(default_factory=list)
     eave_z: float = float("nan")
     ridge_z: float = float("nan")
     inlier_fraction: float = 0.0
@@ -194,7 +197,7 @@ def classify_roof(
     pitched_area = sum(p.area_m2 for p in pitched)
     total = flat_area + pitched_area
     if not pitched or pitched_area < 0.1 * total:
-        levels = _levels(flat, params)
+        levels, shape.level_min_area_m2 = _levels(flat, params)
         shape.levels = [z + z_offset for z in levels]
         shape.roof_type = "multi-level" if len(levels) > 1 else "flat"
         deck = min(levels) + z_offset if levels else flat[0].z_median + z_offset
@@ -218,8 +221,9 @@ def classify_roof(
     return shape
 
 
-def _levels(flat: list[Plane], params: HeightsParams) -> list[float]:
-    """Heights (relative) of flat levels: planes clustered by height, big enough to count."""
+def _levels(flat: list[Plane], params: HeightsParams) -> tuple[list[float], list[float]]:
+    """Heights (relative) of flat levels: planes clustered by height, big enough to count;
+    and per level the smallest area (m2) it counts with (see :class:`RoofShape`)."""
     order = sorted(flat, key=lambda p: p.z_median)
     groups: list[list[Plane]] = []
     for p in order:
@@ -238,4 +242,5 @@ def _levels(flat: list[Plane], params: HeightsParams) -> list[float]:
         # rooftop unit (planes below min_plane_area_m2 never reach here)
         gap = np.abs(z[:, None] - z[None, big]).min(axis=1)
         keep |= gap >= params.tall_level_step_m
-    return [float(v) for v in z[keep]]
+    min_area = np.where(big, params.min_level_area_m2, params.min_plane_area_m2)
+    return [float(v) for v in z[keep]], [float(a) for a in min_area[keep]]
