@@ -37,12 +37,11 @@ def _copy_model(tmp_path: Path, stem: str = "m") -> tuple[Path, dict]:
 
 
 def test_bundled_models_are_small_and_carded() -> None:
-    assert BUNDLED_ONNX.stat().st_size <= 5_000_000
+    # sizes and training seeds of every bundled graph: test_every_bundled_card_matches_its_graph
     card = read_card(BUNDLED_CARD)
     assert card.channel_names == ["red", "green", "blue", "ndsm"]
     assert card.classes[card.building_class] == "building"
     assert card.provenance.epochs and card.provenance.train_seeds
-    assert not set(card.provenance.train_seeds) & {1, 2, 3, 4, 5}
     card_q = read_card(MODELS_DIR / f"{DEFAULT_MODEL}-int8.card.yaml")
     assert card_q.channel_names == card.channel_names
     rule = read_card(MODELS_DIR / "ndsm-rule.card.yaml")
