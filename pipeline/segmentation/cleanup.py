@@ -186,15 +186,43 @@ def grow_labels(labels: np.ndarray, mask: np.ndarray, iterations: int) -> np.nda
 
 
 def touching_pairs(labels: np.ndarray) -> np.ndarray:
-    """(k, 2) int array of unique 4-adjacent label pairs (a < b, both > 0)."""
-    pairs = []
-    for a, b in ((labels[:, :-1], labels[:, 1:]), (labels[:-1], labels[1:])):
-        touch = (a != b) & (a > 0) & (b > 0)
-        if touch.any():
-            pairs.append(np.stack([a[touch], b[touch]], 1))
-    if not pairs:
-        return np.empty((0, 2), np.int64)
-    return np.unique(np.sort(np.concatenate(pairs), axis=1), axis=0)
+    """(k, 2) int array of unique 4-adjacent label pairs (a < b, both > 0), sorted."""
+    a, b, _ = boundary_edges(labels)
+    keep = (a > 0) & (a < b)
+    return np.stack([a[keep], b[keep]], 1)
+
+
+def boundary_edges(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel edges between different labels, 4-adjacent: ``(a, b, count)`` for every ordered
+    pair of labels ``a != b`` that touch (``count`` edges; label 0 = background, and the
+    window's border counts as background)."""
+    lab = np.pad(labels, 1)
+    n = int(lab.max()) + 1
+    codes = []
+    for x, y in ((lab[:, :-1], lab[:, 1:]), (lab[:-1], lab[1:])):
+        cut = x != y
+        a, b = x[cut].astype(np.int64), y[cut].astype(np.int64)
+        codes += [a * n + b, b * n + a]
+    code, count = np.unique(np.concatenate(codes), return_counts=True)
+    return code // n, code % n, count
+
+
+def merge_wrapped(labels: np.ndarray, share_min: float) -> np.ndarray:
+    """Merge every part with the neighbour that holds at least ``share_min`` of its outline.
+
+    A part wrapped on three sides or more by one other part lies on that building's roof (a
+    stair house, lift room or penthouse level, whatever its material) or is an inner wing of
+    it: a separate building shares at most a wall or two with a neighbour. Outline lengths
+    count pixel edges; the window's border counts as background.
+    """
+    if int(labels.max()) < 2:
+        return labels
+    a, b, count = boundary_edges(labels)
+    outline = np.bincount(a, weights=count, minlength=int(labels.max()) + 1)
+    wrapped = (a > 0) & (b > 0) & (count >= share_min * outline[a])
+    if not wrapped.any():
+        return labels
+    return merge_pairs(labels, np.stack([a[wrapped], b[wrapped]], 1))
 
 
 def merge_pairs(labels: np.ndarray, pairs: np.ndarray) -> np.ndarray:
@@ -214,6 +242,66 @@ def merge_pairs(labels: np.ndarray, pairs: np.ndarray) -> np.ndarray:
             parent[max(ri, rj)] = min(ri, rj)
     roots = np.array([find(i) for i in range(n)])
     return roots[labels].astype(np.int32)
+
+
+def ridge_pairs(
+    labels: np.ndarray,
+    pairs: np.ndarray,
+    ndsm: np.ndarray,
+    pitched: np.ndarray,
+    tilt: np.ndarray,
+    *,
+    slope_min: float,
+    cos_max: float,
+    step_m: float,
+) -> np.ndarray:
+    """bool per touching pair (``pairs`` from :func:`touching_pairs`): the two planes of one
+    gable or hip roof meeting at its ridge.
+
+    Both are pitched (``pitched`` from :func:`roof_forms`) and single planes (their uphill
+    tilts, ``tilt`` from the same, at least ``slope_min`` m/m long: a whole gable's median
+    gradient is ~0), the tilts point in opposite directions (cosine at most ``cos_max``),
+    each part rises toward the other's centroid, and the nDSM does not step across their
+    shared edge (mean absolute difference of the pixel pairs across it below ``step_m``,
+    metres). Two neighbours whose roofs slope toward each other meet in a valley, not a
+    ridge; neighbours along a gable end have parallel tilts. The sunlit and the shaded plane
+    of a gable differ in colour (the shaded one is lit by the sky alone), so the material
+    test cannot join them.
+    """
+    a, b = pairs[:, 0], pairs[:, 1]
+    ta, tb = tilt[a], tilt[b]
+    la, lb = np.linalg.norm(ta, axis=1), np.linalg.norm(tb, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = (ta * tb).sum(1) / (la * lb)
+    # NaN tilts and cosines compare False
+    ridge = (pitched[a] == 1) & (pitched[b] == 1) & (la >= slope_min) & (lb >= slope_min)
+    ridge &= cos <= cos_max
+    if not ridge.any():
+        return ridge
+    n = int(labels.max()) + 1
+    idx = np.flatnonzero(labels)
+    flat = labels.ravel()[idx]
+    rows, cols = np.divmod(idx, labels.shape[1])
+    size = np.maximum(np.bincount(flat, minlength=n), 1)
+    # (col, row) like the tilt's (x east, y down the rows)
+    centre = np.stack([np.bincount(flat, weights=v, minlength=n) / size for v in (cols, rows)], 1)
+    d = centre[b] - centre[a]
+    ridge &= ((ta * d).sum(1) > 0) & ((tb * d).sum(1) < 0)
+    if not ridge.any():
+        return ridge
+    z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)
+    sums, counts = np.zeros(len(pairs)), np.zeros(len(pairs))
+    codes = a.astype(np.int64) * n + b
+    for x, y, zx, zy in (
+        (labels[:, :-1], labels[:, 1:], z[:, :-1], z[:, 1:]),
+        (labels[:-1], labels[1:], z[:-1], z[1:]),
+    ):
+        cut = (x != y) & (x > 0) & (y > 0)
+        lo, hi = np.minimum(x[cut], y[cut]), np.maximum(x[cut], y[cut])
+        pos = np.searchsorted(codes, lo.astype(np.int64) * n + hi)
+        sums += np.bincount(pos, weights=np.abs(zx[cut] - zy[cut]), minlength=len(pairs))
+        counts += np.bincount(pos, minlength=len(pairs))
+    return ridge & (sums < step_m * counts)
 
 
 def _mean_colours(labels: np.ndarray, colour: np.ndarray) -> np.ndarray:
@@ -248,6 +336,7 @@ def merge_same_material(
     tilt: np.ndarray | None = None,
     tilt_max: float | None = None,
     shadow: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
+    ridge: tuple[np.ndarray, float, float, float] | None = None,
 ) -> np.ndarray:
     """Merge touching instances whose roofs have the same chromaticity.
 
@@ -275,6 +364,10 @@ def merge_same_material(
     ``ratio_max`` times the other's and it is lower: the lower level of a multi-level building
     behind a higher one, lit by the sky only. Its chromaticity is compared after removing the
     shadow's tint (the smaller of the two distances counts).
+
+    ``ridge``: optional ``(ndsm, slope_min, cos_max, step_m)`` (needs ``pitched`` and
+    ``tilt``): two planes of one gable or hip roof (:func:`ridge_pairs`) merge whatever their
+    colours.
     """
     if int(labels.max()) < 2:
         return labels
@@ -302,26 +395,51 @@ def merge_same_material(
             flat = (pitched[a] == 0) & (pitched[b] == 0)
             # NaN tilt (no interior) compares False: never splits a pair
             same &= ~(flat & (np.linalg.norm(tilt[a] - tilt[b], axis=1) >= tilt_max))
+        if ridge is not None and tilt is not None:
+            ndsm, slope_min, cos_max, step_m = ridge
+            same |= ridge_pairs(
+                labels,
+                pairs,
+                ndsm,
+                pitched,
+                tilt,
+                slope_min=slope_min,
+                cos_max=cos_max,
+                step_m=step_m,
+            )
     return merge_pairs(labels, pairs[same])
 
 
 def _label_quantile(
-    labels: np.ndarray, values: np.ndarray, q: float, fill: float = np.nan, n: int = 0
+    labels: np.ndarray,
+    values: np.ndarray,
+    q: float | tuple[float, ...],
+    fill: float = np.nan,
+    n: int = 0,
 ) -> np.ndarray:
-    """(max(n, labels.max() + 1),) ``q`` quantile of ``values`` over each label's pixels
-    (``labels > 0``), vectorised by one sort; ``fill`` for labels without pixels (and 0)."""
+    """``q`` quantile (the lower of two neighbours) of the finite ``values`` over each label's
+    pixels (``labels > 0``), vectorised by one sort: shape (max(n, labels.max() + 1),), or
+    (len(q), that) for a tuple ``q``; ``fill`` for labels without pixels (and 0)."""
+    qs = np.atleast_1d(np.asarray(q, np.float64))
     n = max(n, int(labels.max()) + 1)
     idx = np.flatnonzero(labels)
-    lab = labels.ravel()[idx]
-    v = np.asarray(values).ravel()[idx]
-    order = np.lexsort((v, lab))
-    counts = np.bincount(lab, minlength=n)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    out = np.full(n, fill, np.float64)
-    has = counts > 0
-    pick = starts[has] + np.floor(q * (counts[has] - 1)).astype(np.int64)
-    out[has] = v[order][pick]
-    return out
+    out = np.full((len(qs), n), fill, np.float64)
+    if idx.size:
+        lab = labels.ravel()[idx]
+        v = np.asarray(values, np.float64).ravel()[idx]
+        # one float sort of the key label * span + value orders by label, then value (3x
+        # faster than lexsort); the value comes back to ~1e-10 of itself
+        lo = float(v.min())
+        span = float(v.max()) - lo + 1.0
+        key = lab * span + (v - lo)
+        key.sort()
+        counts = np.bincount(lab, minlength=n)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        has = np.flatnonzero(counts)
+        for k, qk in enumerate(qs):
+            pick = starts[has] + np.floor(qk * (counts[has] - 1)).astype(np.int64)
+            out[k, has] = key[pick] - has * span + lo
+    return out if isinstance(q, tuple) else out[0]
 
 
 def part_interior(labels: np.ndarray) -> np.ndarray:
@@ -457,9 +575,15 @@ def _merge_close(
 
 
 def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
-    """(n, 3) mean chromaticity per label of its pixels at least as bright as its mean.
+    """(n, 3) chromaticity per label: the per-channel median over its pixels at least as
+    bright as its mean, normalised to sum 1.
 
-    Cast shadows are darker and tinted by the sky; the brighter half of a part is sunlit.
+    Cast shadows are darker and tinted by the sky; the brighter half of a part is sunlit. The
+    median, not the mean: rooftop units, skylights and stair houses (often white, or of
+    another material) are a minority of a roof's sunlit pixels and would pull a mean away
+    from the roof's own material. (Capping the brightness for the threshold's mean, so that
+    such units cannot raise it, was tried and dropped: it let partly shadowed pixels in and
+    split more buildings on validation seeds 1903 and 2000-2004.)
     """
     n = int(labels.max()) + 1
     # building pixels only (a fraction of the window); label 0 gets chroma 0 as before
@@ -471,8 +595,9 @@ def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     mean_b = np.bincount(flat, weights=bright, minlength=n) / counts
     lit = bright >= mean_b[flat]
     chroma = rgb[:, lit] / np.maximum(bright[lit], 1e-6)
-    n_lit = np.maximum(np.bincount(flat[lit], minlength=n), 1)
-    return np.stack([np.bincount(flat[lit], weights=c, minlength=n) / n_lit for c in chroma], 1)
+    out = np.stack([_label_quantile(flat[lit], c, 0.5, fill=0.0, n=n) for c in chroma], 1)
+    total = out.sum(1, keepdims=True)
+    return np.divide(out, total, out=np.zeros_like(out), where=total > 0)
 
 
 SHADOW_BAND = (0.2, 0.42)  # deep-shadow pixels: brightness / the part's 90th percentile
@@ -542,7 +667,7 @@ def merge_building_parts(
     ``labels``) first, then ``merge_chroma_max`` with ``merge_pitch_slope``,
     ``merge_tilt_max`` and ``merge_shadow_ratio`` (:func:`merge_same_material`,
     :func:`roof_forms`, :func:`shadow_tint`; need ``layers["ndsm"]`` and ``gsd_m``), then
-    ``merge_colour_max``
+    ``merge_wrapped_share`` (:func:`merge_wrapped`), then ``merge_colour_max``
     (:func:`merge_similar_neighbours`); without imagery the labels are returned unchanged.
     """
     if not all(c in layers for c in ("red", "green", "blue")):
@@ -570,9 +695,22 @@ def merge_building_parts(
             if tint is not None:
                 z_mean = _mean_colours(labels, np.asarray(layers["ndsm"])[None])[:, 0]
                 shadow = (tint, b90, z_mean, params.merge_shadow_ratio)
+        ridge = None
+        if pitched is not None and None not in (params.merge_ridge_cos, params.split_step_m):
+            slope = params.merge_pitch_slope
+            ridge = (layers["ndsm"], slope, params.merge_ridge_cos, params.split_step_m)
         labels = merge_same_material(
-            labels, rgb, params.merge_chroma_max, pitched, tilt, params.merge_tilt_max, shadow
+            labels,
+            rgb,
+            params.merge_chroma_max,
+            pitched,
+            tilt,
+            params.merge_tilt_max,
+            shadow,
+            ridge,
         )
+    if params.merge_wrapped_share is not None:
+        labels = merge_wrapped(labels, params.merge_wrapped_share)
     if params.merge_colour_max is not None:
         labels = merge_similar_neighbours(labels, rgb, params.merge_colour_max)
     return labels

@@ -127,6 +127,20 @@ class SegmentParams(BaseModel):
         "compared after removing the survey's shadow tint (estimated from shadowed and sunlit "
         "pixels of its flat roofs; 0.55 chosen on validation seeds 501-505); None = off.",
     )
+    merge_ridge_cos: float | None = Field(
+        -0.7,
+        description="With merge_pitch_slope and merge_tilt_max: two touching pitched parts, "
+        "each a single plane (tilt >= merge_pitch_slope), whose uphill tilts are opposite "
+        "(cosine <= this), that rise toward each other and meet without an nDSM step "
+        "(split_step_m) are the planes of one gable or hip and re-merge whatever their "
+        "colours (the shaded plane is lit by the sky alone); None = off.",
+    )
+    merge_wrapped_share: float | None = Field(
+        0.7,
+        description="After the material re-merge, a part merges with the neighbour holding at "
+        "least this share (0..1) of its outline: wrapped on three sides, it is a structure on "
+        "that roof or a wing of it, not another building; None = off.",
+    )
     split_chroma_step: float | None = Field(
         0.05,
         description="With imagery, also cut instances where the roof chromaticity (3x3 range, "
