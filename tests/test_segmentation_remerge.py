@@ -32,7 +32,7 @@ def _two_levels(unit: bool, low_roof: np.ndarray = GREEN):
     """A higher level (label 1, 9 m) wall to wall with a lower one (label 2, 6 m), whose
     western quarter lies in the higher level's cast shadow; the lower level optionally
     carries a white rooftop unit, 1.5 m tall, on 12 % of its area (the samples' parts with a
-    unit: 9-16 % of the sunlit pixels white, 20-40 % in shadow)."""
+    unit: 9-16 % of the sunlit pixels white, 35-54 % of all pixels below the mean brightness)."""
     h, w = 80, 140
     labels = np.zeros((h, w), np.int32)
     ndsm = np.zeros((h, w), np.float32)
@@ -74,7 +74,7 @@ def test_levels_of_two_materials_stay_apart_with_or_without_a_unit() -> None:
 def test_boundary_edges_count_pixel_edges_and_the_window_border() -> None:
     labels = np.zeros((4, 6), np.int32)
     labels[:, :3], labels[1:3, 3:5] = 1, 2
-    a, b, count = boundary_edges(labels)
+    a, b, count, _ = boundary_edges(labels)
     edges = {(int(i), int(j)): int(c) for i, j, c in zip(a, b, count, strict=True)}
     assert edges[(1, 2)] == edges[(2, 1)] == 2
     assert edges[(1, 0)] == 4 + 3 + 3 + 2  # window border on three sides, background east

@@ -187,24 +187,36 @@ def grow_labels(labels: np.ndarray, mask: np.ndarray, iterations: int) -> np.nda
 
 def touching_pairs(labels: np.ndarray) -> np.ndarray:
     """(k, 2) int array of unique 4-adjacent label pairs (a < b, both > 0), sorted."""
-    a, b, _ = boundary_edges(labels)
+    a, b, _, _ = boundary_edges(labels)
     keep = (a > 0) & (a < b)
     return np.stack([a[keep], b[keep]], 1)
 
 
-def boundary_edges(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixel edges between different labels, 4-adjacent: ``(a, b, count)`` for every ordered
-    pair of labels ``a != b`` that touch (``count`` edges; label 0 = background, and the
-    window's border counts as background)."""
+def boundary_edges(
+    labels: np.ndarray, values: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """Pixel edges between different labels, 4-adjacent: ``(a, b, count, diff)`` for every
+    ordered pair of labels ``a != b`` that touch, sorted by ``(a, b)`` (``count`` edges; label
+    0 = background, and the window's border counts as background). With ``values`` (same
+    shape as ``labels``), ``diff`` is the sum over each pair's edges of the absolute value
+    difference across the edge; else None."""
     lab = np.pad(labels, 1)
+    val = None if values is None else np.pad(values, 1)
     n = int(lab.max()) + 1
-    codes = []
-    for x, y in ((lab[:, :-1], lab[:, 1:]), (lab[:-1], lab[1:])):
-        cut = x != y
-        a, b = x[cut].astype(np.int64), y[cut].astype(np.int64)
+    codes, diffs = [], []
+    for x, y in ((np.s_[:, :-1], np.s_[:, 1:]), (np.s_[:-1], np.s_[1:])):
+        cut = lab[x] != lab[y]
+        a, b = lab[x][cut].astype(np.int64), lab[y][cut].astype(np.int64)
         codes += [a * n + b, b * n + a]
-    code, count = np.unique(np.concatenate(codes), return_counts=True)
-    return code // n, code % n, count
+        if val is not None:
+            d = np.abs(val[x][cut] - val[y][cut])
+            diffs += [d, d]
+    if val is None:
+        code, count = np.unique(np.concatenate(codes), return_counts=True)
+        return code // n, code % n, count, None
+    code, inverse, count = np.unique(np.concatenate(codes), return_inverse=True, return_counts=True)
+    diff = np.bincount(inverse, weights=np.concatenate(diffs), minlength=len(code))
+    return code // n, code % n, count, diff
 
 
 def merge_wrapped(labels: np.ndarray, share_min: float) -> np.ndarray:
@@ -217,7 +229,7 @@ def merge_wrapped(labels: np.ndarray, share_min: float) -> np.ndarray:
     """
     if int(labels.max()) < 2:
         return labels
-    a, b, count = boundary_edges(labels)
+    a, b, count, _ = boundary_edges(labels)
     outline = np.bincount(a, weights=count, minlength=int(labels.max()) + 1)
     wrapped = (a > 0) & (b > 0) & (count >= share_min * outline[a])
     if not wrapped.any():
@@ -290,18 +302,11 @@ def ridge_pairs(
     if not ridge.any():
         return ridge
     z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)
-    sums, counts = np.zeros(len(pairs)), np.zeros(len(pairs))
-    codes = a.astype(np.int64) * n + b
-    for x, y, zx, zy in (
-        (labels[:, :-1], labels[:, 1:], z[:, :-1], z[:, 1:]),
-        (labels[:-1], labels[1:], z[:-1], z[1:]),
-    ):
-        cut = (x != y) & (x > 0) & (y > 0)
-        lo, hi = np.minimum(x[cut], y[cut]), np.maximum(x[cut], y[cut])
-        pos = np.searchsorted(codes, lo.astype(np.int64) * n + hi)
-        sums += np.bincount(pos, weights=np.abs(zx[cut] - zy[cut]), minlength=len(pairs))
-        counts += np.bincount(pos, minlength=len(pairs))
-    return ridge & (sums < step_m * counts)
+    ea, eb, count, dz = boundary_edges(labels, z)
+    # each pair once (a < b), sorted like touching_pairs; find this function's pairs in it
+    one = (ea > 0) & (ea < eb)
+    pos = np.searchsorted(ea[one] * n + eb[one], a.astype(np.int64) * n + b)
+    return ridge & (dz[one][pos] < step_m * count[one][pos])
 
 
 def _mean_colours(labels: np.ndarray, colour: np.ndarray) -> np.ndarray:
