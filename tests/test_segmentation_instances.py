@@ -34,8 +34,9 @@ def _block(heights: tuple[float, float], colours: tuple[tuple, tuple]) -> dict[s
 
 def _instances(layers: dict[str, np.ndarray], params: SegmentParams) -> np.ndarray:
     mask = layers["ndsm"] > 2.0
-    lab = label_instances(mask, GSD, interior=mask, ndsm=layers["ndsm"], step_m=params.split_step_m)
-    return merge_building_parts(lab, layers, params)
+    step = params.split_step_m
+    lab, levels = label_instances(mask, GSD, interior=mask, ndsm=layers["ndsm"], step_m=step)
+    return merge_building_parts(lab, layers, params, levels=levels)
 
 
 def _n(labels: np.ndarray) -> int:
@@ -108,7 +109,7 @@ def test_terraced_pair_of_one_height_is_cut_on_the_colour_edge() -> None:
     layers = _block((6.0, 6.0), ((150, 60, 50), (70, 80, 120)))
     assert _n(_instances(layers, SegmentParams())) == 1
     mask = layers["ndsm"] > 2.0
-    lab = label_instances(mask, GSD, interior=mask)
+    lab, _ = label_instances(mask, GSD, interior=mask)
     lab = merge_building_parts(lab, layers, COLOUR_SPLIT, gsd_m=GSD)
     assert _n(lab) == 2
     assert len(np.unique(lab[8:48, 10:50])) == 1 and len(np.unique(lab[8:48, 54:94])) == 1
@@ -148,7 +149,7 @@ def test_a_gable_never_remerges_with_a_flat_block_of_its_colour() -> None:
     ridge = 4.0 + 3.0 * (1.0 - np.abs(rows - 27.5) / 20.0)  # 40 px deep: 0.6 m/m slopes
     nd[8:48, 52:96] = ridge[8:48, None]
     mask = nd > 2.0
-    lab = label_instances(mask, GSD, interior=mask, ndsm=nd, step_m=0.5)
+    lab, _ = label_instances(mask, GSD, interior=mask, ndsm=nd, step_m=0.5)
     assert _n(lab) >= 2
     assert roof_forms(lab, nd, GSD, 0.25)[0][[lab[28, 20], lab[20, 70]]].tolist() == [0, 1]
     assert _n(merge_building_parts(lab, layers, SegmentParams(merge_pitch_slope=None))) == 1
@@ -157,7 +158,7 @@ def test_a_gable_never_remerges_with_a_flat_block_of_its_colour() -> None:
     # the level parts of a multi-level block (both flat) still merge
     flat = _block((9.0, 4.0), ((120, 118, 112), (120, 118, 112)))
     m2 = flat["ndsm"] > 2.0
-    lab2 = label_instances(m2, GSD, interior=m2, ndsm=flat["ndsm"], step_m=0.5)
+    lab2, _ = label_instances(m2, GSD, interior=m2, ndsm=flat["ndsm"], step_m=0.5)
     assert _n(merge_building_parts(lab2, flat, SegmentParams(), gsd_m=GSD)) == 1
 
 
@@ -182,3 +183,62 @@ def test_planar_roof_test_drops_a_crown_and_keeps_roofs() -> None:
     assert 3 not in drop_nonplanar(labels, residual, 0.05, 0.02)
     # without residuals (no lidar there) nothing is judged
     assert (drop_nonplanar(labels, np.full(labels.shape, np.nan), 0.05, 0.02) == labels).all()
+
+
+def test_a_tower_without_its_own_seed_is_not_shared_out_between_its_neighbours() -> None:
+    """704 b8 of the cross-check seeds: a 15 m tower between a 3.5 m level of its building
+    and a 4 m neighbour. The model's interior class holds only a rooftop box on the tower
+    (too small to seed), so the seeds on either side grew over the wall into the tower and
+    cut it where their fronts met; its height then went to the wrong building."""
+    h, w = 40, 120  # 10 m x 30 m at 0.25 m
+    ndsm = np.zeros((h, w), np.float32)
+    ndsm[8:32, 4:48] = 3.5  # the building's low level, 11 m
+    ndsm[8:32, 48:66] = 15.0  # its tower, 4.5 m x 6 m = 27 m2
+    ndsm[8:32, 66:116] = 4.0  # the neighbour, wall to wall
+    mask = ndsm > 2.0
+    interior = np.zeros_like(mask)
+    interior[10:30, 6:46] = True
+    interior[10:30, 68:114] = True
+    interior[18:22, 55:59] = True  # the rooftop box: 1 m2, below the 3.75 m2 seed minimum
+    lab, levels = label_instances(mask, GSD, interior=interior, ndsm=ndsm, step_m=0.5)
+    tower = lab[8:32, 49:65]  # inside its walls
+    assert len(np.unique(tower)) == 1 and tower[0, 0] > 0
+    parts = {int(lab[20, 20]), int(lab[20, 56]), int(lab[20, 90])}
+    assert len(parts) == 3  # low level, tower, neighbour: the re-merge decides on the tower
+    assert levels is None or not levels.any()  # divided before: no way back to one side
+    grey = np.full((3, h, w), 120.0, np.float32)
+    for (c0, c1), colour in zip(
+        ((4, 48), (48, 66), (66, 116)),
+        ((140, 160, 120), (150, 90, 80), (90, 100, 160)),
+        strict=True,
+    ):
+        grey[:, 8:32, c0:c1] = np.array(colour, np.float32)[:, None, None]
+    layers = {"ndsm": ndsm, "red": grey[0], "green": grey[1], "blue": grey[2]}
+    assert _n(merge_building_parts(lab, layers, SegmentParams(), GSD, levels)) == 3
+    # without the step split the seeds still cut the tower in two, as before
+    lab_plain, _ = label_instances(mask, GSD, interior=interior)
+    assert len(np.unique(lab_plain[8:32, 49:65])) == 2
+
+
+def test_a_low_level_against_its_building_only_goes_back_to_it() -> None:
+    """702 b31: the low level of a multi-level building, without a seed, under a tree crown
+    (its colour is not its building's). It touches no other building: the seeds grown across
+    its wall gave it whole to its building, and so does the re-merge when the material test
+    leaves it alone."""
+    h, w = 56, 72
+    ndsm = np.zeros((h, w), np.float32)
+    ndsm[8:48, 8:48] = 15.0  # the building, 10 m x 10 m
+    ndsm[8:48, 48:60] = 3.5  # its low level, 3 m x 10 m, along one wall
+    rgb = np.full((3, h, w), 90.0, np.float32)
+    rgb[:, 8:48, 8:48] = np.array([140.0, 160.0, 120.0])[:, None, None]
+    rgb[:, 8:48, 48:60] = np.array([60.0, 50.0, 70.0])[:, None, None]
+    layers = {"ndsm": ndsm, "red": rgb[0], "green": rgb[1], "blue": rgb[2]}
+    mask = ndsm > 2.0
+    interior = np.zeros_like(mask)
+    interior[10:46, 10:46] = True
+    lab, levels = label_instances(mask, GSD, interior=interior, ndsm=ndsm, step_m=0.5)
+    assert levels is not None and levels[20, 54] and not levels[20, 20]
+    assert lab[20, 54] != lab[20, 20]  # a part of its own first
+    params = SegmentParams()
+    assert _n(merge_building_parts(lab, layers, params, GSD, levels)) == 1
+    assert _n(merge_building_parts(lab, layers, params, GSD)) == 2  # the colours differ

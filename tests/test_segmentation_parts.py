@@ -130,13 +130,13 @@ def test_label_instances_splits_on_edge_class_and_steps() -> None:
     m[10:50, 10:90] = True  # two 10 m x 10 m buildings wall to wall at column 50
     interior = m.copy()
     interior[:, 48:52] = False
-    lab = label_instances(m, 0.25, interior=interior, min_area_m2=15)
+    lab, _ = label_instances(m, 0.25, interior=interior, min_area_m2=15)
     assert len(np.unique(lab[m])) == 2 and (lab[~m] == 0).all() and (lab[m] > 0).all()
     ndsm = np.where(m, 6.0, 0.0).astype(np.float32)
     ndsm[:, 50:] *= 2
-    lab2 = label_instances(m, 0.25, ndsm=ndsm, step_m=2.5, min_area_m2=15)
+    lab2, _ = label_instances(m, 0.25, ndsm=ndsm, step_m=2.5, min_area_m2=15)
     assert len(np.unique(lab2[m])) == 2
-    assert len(np.unique(label_instances(m, 0.25, min_area_m2=15)[m])) == 1
+    assert len(np.unique(label_instances(m, 0.25, min_area_m2=15)[0][m])) == 1
 
 
 def test_regularise_snaps_noisy_rotated_rectangle_within_tolerance() -> None:

@@ -9,7 +9,7 @@ import shapely
 from shapely.geometry import Polygon, box
 
 from pipeline.segmentation.ids import building_ids
-from pipeline.segmentation.seams import in_core, resolve_seams
+from pipeline.segmentation.seams import in_core, resolve_seams, separate_overlaps
 
 CORE_A = (0.0, 0.0, 100.0, 100.0)  # tile A: x 0-100
 CORE_B = (100.0, 0.0, 200.0, 100.0)  # tile B: x 100-200
@@ -184,8 +184,22 @@ def test_sample_seed_502_l_shaped_building_across_a_seam_is_found(tmp_path) -> N
     ell = truth.loc[truth["id"] == 43].geometry.iloc[0]  # 855 m2, was lost by both tiles
     covered = shapely.area(shapely.intersection(gdf.geometry.values, ell)).sum() / ell.area
     assert covered > 0.9
-    # and nothing twice: no two footprints overlap
+    # and nothing twice: no two footprints overlap, not even along a shared wall (before
+    # separate_overlaps, touching buildings' regularised outlines overlapped by up to 1.27 m2)
     g = gdf.geometry.values
     i, j = shapely.STRtree(g).query(g, predicate="intersects")
     m = i < j
-    assert (shapely.area(shapely.intersection(g[i[m]], g[j[m]])) < 1.0).all()
+    assert (shapely.area(shapely.intersection(g[i[m]], g[j[m]])) < 0.01).all()
+
+
+def test_separate_overlaps_takes_the_shared_strip_from_the_smaller_footprint() -> None:
+    big = shapely.box(0, 0, 20, 10)
+    small = shapely.box(19.9, 0, 30, 10)  # its wall landed 0.1 m inside the big one
+    apart = shapely.box(40, 0, 50, 10)
+    touching = shapely.box(30, 0, 35, 10)  # shares the small one's wall exactly
+    out = separate_overlaps(np.array([big, small, apart, touching]))
+    assert out[0].equals(big) and out[2].equals(apart) and out[3].equals(touching)
+    assert (
+        abs(out[1].area - 100.0) < 1e-6
+        and shapely.area(shapely.intersection(out[0], out[1])) < 1e-9
+    )

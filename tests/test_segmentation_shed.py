@@ -30,7 +30,8 @@ def _n(labels: np.ndarray) -> int:
 
 def _segment_labels(ndsm: np.ndarray) -> np.ndarray:
     mask = ndsm > 2.0
-    lab = label_instances(mask, GSD, interior=mask, ndsm=ndsm, step_m=SegmentParams().split_step_m)
+    step = SegmentParams().split_step_m
+    lab, _ = label_instances(mask, GSD, interior=mask, ndsm=ndsm, step_m=step)
     assert _n(lab) == 2  # the nDSM step cut them
     return lab
 

@@ -44,6 +44,41 @@ STITCH_GRID_M = 0.001
 SEAM_TOUCH_M = 0.01
 
 
+def separate_overlaps(geoms: np.ndarray) -> np.ndarray:
+    """``geoms`` (polygons, metres) with every overlap between two of them taken from the
+    smaller one (its largest remaining part is kept).
+
+    Touching buildings are outlined one by one (simplified and regularised, each edge moving
+    up to the regularisation tolerance), so their shared wall can land on both sides of the
+    line: a strip a few centimetres wide along it (up to 1.27 m2 on sample seed 502) would
+    be counted twice. The smaller footprint loses it: its wall moves by the strip's width.
+    """
+    if len(geoms) < 2:
+        return geoms
+    i, j = shapely.STRtree(geoms).query(geoms, predicate="overlaps")
+    pair = i < j
+    i, j = i[pair], j[pair]
+    if not len(i):
+        return geoms
+    out = geoms.copy()
+    area = shapely.area(geoms)
+    loser = np.where(area[i] < area[j], i, j)
+    winner = np.where(loser == i, j, i)
+    order = np.argsort(loser, kind="stable")
+    loser, winner = loser[order], winner[order]
+    starts = np.flatnonzero(np.r_[True, loser[1:] != loser[:-1]])
+    for s, e in zip(starts, np.r_[starts[1:], len(loser)], strict=True):  # a few per survey
+        k = int(loser[s])
+        rest = shapely.difference(
+            geoms[k], shapely.union_all(geoms[winner[s:e]]), grid_size=STITCH_GRID_M
+        )
+        parts = shapely.get_parts(_polygonal(np.array([rest]))[0])
+        parts = parts[shapely.get_type_id(parts) == shapely.GeometryType.POLYGON]
+        if len(parts):
+            out[k] = parts[int(np.argmax(shapely.area(parts)))]
+    return out
+
+
 def in_core(points: np.ndarray, core_bounds: BBox) -> np.ndarray:
     """Whether (N, 2) x/y points (metres, working CRS) lie in the core.
 
@@ -91,6 +126,8 @@ def resolve_seams(
        the footprint's part there is added: a building is not cut at a seam.
     4. Each group's pieces are united on a ``STITCH_GRID_M`` grid; separate parts of at least
        ``min_area_m2`` are footprints of their own, smaller ones go.
+    5. Where two buildings' outlines overlap, the smaller gives the overlap up
+       (:func:`separate_overlaps`).
 
     A building that lies in one core keeps its tile's outline unchanged. Ids derive from the
     geometry, so reruns and a changed neighbouring tile give the same ids; ``area_m2`` is
@@ -174,7 +211,7 @@ def resolve_seams(
         out_geoms += list(polys[keep])
         out_conf += [float(np.average(conf[src[s:e]], weights=w))] * int(keep.sum())
     out = allf.iloc[rows].reset_index(drop=True)
-    out = gpd.GeoDataFrame(out, geometry=out_geoms, crs=crs)
+    out = gpd.GeoDataFrame(out, geometry=list(separate_overlaps(np.array(out_geoms))), crs=crs)
     if rows:
         g = out.geometry.to_numpy()
         out["id"] = building_ids(list(g))  # ties between tiles' outlines settled once, here

@@ -274,7 +274,7 @@ def segment_window(
             min_area_m2=params.min_area_m2,
             max_hole_m2=params.max_hole_m2,
         )
-        labels_m = label_instances(
+        labels_m, levels_m = label_instances(
             mask_m,
             card.gsd_m,
             interior=interior,
@@ -283,7 +283,7 @@ def segment_window(
             min_area_m2=params.min_area_m2,
         )
         if interior is not None:  # split parts of one roof (same material) merge again
-            labels_m = merge_building_parts(labels_m, m, params, gsd_m=card.gsd_m)
+            labels_m = merge_building_parts(labels_m, m, params, card.gsd_m, levels_m)
         if residual_m is not None:
             labels_m = drop_nonplanar(
                 labels_m, residual_m, params.planar_seed_max_m, params.planar_min_share
