@@ -8,6 +8,7 @@ from pipeline.segmentation.cleanup import (
     _sunlit_chroma,
     boundary_edges,
     merge_building_parts,
+    merge_same_material,
     merge_wrapped,
     ridge_pairs,
     roof_forms,
@@ -146,3 +147,20 @@ def test_a_valley_or_a_step_between_two_pitched_roofs_is_two_buildings() -> None
         assert not _ridge(labels, layers["ndsm"]), kw
         out = merge_building_parts(labels, layers, SegmentParams(), gsd_m=GSD)
         assert out[30, 20] != out[30, 45], kw
+
+
+def test_a_large_rooftop_unit_does_not_hide_the_roof_material() -> None:
+    """703 b29 / 603 b2: a level whose brightest pixels are mostly a white rooftop unit has a
+    white "sunlit" median; its own roof is the material of the level beside it. Pixels more
+    than split_step_m above their part's median nDSM stand on the roof and are left out."""
+    labels = np.zeros((48, 88), np.int32)
+    labels[4:44, 4:44] = 1  # the upper level, 10 m x 10 m
+    labels[4:44, 44:84] = 2  # its lower level, same membrane
+    ndsm = np.where(labels == 1, 9.0, np.where(labels == 2, 5.0, 0.0)).astype(np.float32)
+    rgb = np.full((3, 48, 88), 90.0, np.float32)
+    rgb[:, labels > 0] = np.array([120.0, 140.0, 110.0])[:, None]
+    rgb[:, 10:36, 10:30] = 232.0  # a white unit, 5 m x 6.5 m: a third of the level
+    ndsm[10:36, 10:30] = 11.0
+    assert len(np.unique(merge_same_material(labels, rgb, 0.02))) == 3  # 0, 1, 2: apart
+    merged = merge_same_material(labels, rgb, 0.02, units=(ndsm, 0.5))
+    assert len(np.unique(merged)) == 2 and merged[20, 20] == merged[20, 60]

@@ -440,6 +440,7 @@ def merge_same_material(
     tilt_max: float | None = None,
     shadow: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
     ridge: tuple[np.ndarray, float, float, float] | None = None,
+    units: tuple[np.ndarray, float] | None = None,
 ) -> np.ndarray:
     """Merge touching instances whose roofs have the same chromaticity.
 
@@ -471,13 +472,17 @@ def merge_same_material(
     ``ridge``: optional ``(ndsm, slope_min, cos_max, step_m)`` (needs ``pitched`` and
     ``tilt``): two planes of one gable or hip roof (:func:`ridge_pairs`) merge whatever their
     colours.
+
+    ``units``: optional ``(ndsm, step_m)``: pixels more than ``step_m`` above their part's
+    median nDSM stand on the roof (rooftop units, stair houses, often white) and are left out
+    of its chromaticity.
     """
     if int(labels.max()) < 2:
         return labels
     pairs = touching_pairs(labels)
     if not len(pairs):
         return labels
-    f = _sunlit_chroma(labels, rgb)
+    f = _sunlit_chroma(labels, rgb, None if units is None else _on_roof(labels, *units))
     a, b = pairs[:, 0], pairs[:, 1]
     dist = np.linalg.norm(f[a] - f[b], axis=1)
     if shadow is not None and pitched is not None:
@@ -677,9 +682,22 @@ def _merge_close(
     return merge_pairs(labels, pairs[d < max_distance])
 
 
-def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+def _on_roof(labels: np.ndarray, ndsm: np.ndarray, step_m: float) -> np.ndarray:
+    """Bool mask of the labelled pixels more than ``step_m`` above their label's median nDSM."""
+    n = int(labels.max()) + 1
+    idx = np.flatnonzero(labels)
+    flat = labels.ravel()[idx]
+    z = np.nan_to_num(np.asarray(ndsm, np.float64).ravel()[idx], nan=0.0)
+    out = np.zeros(labels.size, bool)
+    out[idx] = z > _label_quantile(flat, z, 0.5, fill=0.0, n=n)[flat] + step_m
+    return out.reshape(labels.shape)
+
+
+def _sunlit_chroma(
+    labels: np.ndarray, rgb: np.ndarray, skip: np.ndarray | None = None
+) -> np.ndarray:
     """(n, 3) chromaticity per label: the per-channel median over its pixels at least as
-    bright as its mean, normalised to sum 1.
+    bright as its mean, normalised to sum 1; pixels where ``skip`` is True are left out.
 
     Cast shadows are darker and tinted by the sky; the brighter half of a part is sunlit. The
     median, not the mean: rooftop units, skylights and stair houses (often white, or of
@@ -689,6 +707,8 @@ def _sunlit_chroma(labels: np.ndarray, rgb: np.ndarray) -> np.ndarray:
     split more buildings on validation seeds 1903 and 2000-2004.)
     """
     n = int(labels.max()) + 1
+    if skip is not None:
+        labels = np.where(skip, 0, labels)
     # building pixels only (a fraction of the window); label 0 gets chroma 0 as before
     idx = np.flatnonzero(labels)
     flat = labels.ravel()[idx]
@@ -801,6 +821,9 @@ def merge_building_parts(
             if tint is not None:
                 z_mean = _mean_colours(labels, np.asarray(layers["ndsm"])[None])[:, 0]
                 shadow = (tint, b90, z_mean, params.merge_shadow_ratio)
+        units = None  # rooftop structures are not the roof's material
+        if "ndsm" in layers and params.split_step_m is not None:
+            units = (layers["ndsm"], params.split_step_m)
         ridge = None
         if pitched is not None and None not in (params.merge_ridge_cos, params.split_step_m):
             slope = params.merge_pitch_slope
@@ -814,6 +837,7 @@ def merge_building_parts(
             params.merge_tilt_max,
             shadow,
             ridge,
+            units,
         )
     if params.merge_wrapped_share is not None:
         labels = merge_wrapped(labels, params.merge_wrapped_share)
