@@ -145,15 +145,7 @@ def label_instances(
         return _settle(seed_lab, mask, cc, min_px), None
     level_lab, boxes = _level_parts(seed_lab, mask & ~wall_edges(ndsm, step_m), seed_min_px)
     out = _settle(level_lab, mask, cc, min_px)
-    # the level parts that the seeds grown across walls (as before) gave to one seed: it
-    # reaches them and no other does, and what it leaves is tiny, so joined to it too (growth
-    # is local: a window 13 px around the part gives its pixels the labels of the whole mask)
-    held = []
-    for lid, x, y, bw, bh in boxes:
-        win = np.s_[max(y - 13, 0) : y + bh + 13, max(x - 13, 0) : x + bw + 13]
-        reach = grow_labels(seed_lab[win], mask[win], 12)[level_lab[win] == lid]
-        if np.unique(reach[reach > 0]).size == 1 and (reach == 0).sum() < min_px:
-            held.append(lid)
+    held = _held_levels(seed_lab, mask, level_lab, boxes, min_px)
     if not held:
         return out, None
     lut = np.zeros(max(int(out.max()), max(held)) + 1, bool)  # a part may have joined another
@@ -202,6 +194,27 @@ def _level_parts(
     top = int(grown.max())
     boxes = [(int(i) + top, *(int(v) for v in stats[i, :4])) for i in np.flatnonzero(own)]
     return np.where(own[rest_lab], rest_lab + top, grown).astype(np.int32), boxes
+
+
+def _held_levels(
+    seed_lab: np.ndarray,
+    mask: np.ndarray,
+    level_lab: np.ndarray,
+    boxes: list[tuple[int, int, int, int, int]],
+    min_px: float,
+) -> list[int]:
+    """Labels of the level parts (``boxes`` from :func:`_level_parts`) that the seeds grown
+    across walls, as before levels became parts, gave to one seed: it reaches them, no other
+    does, and what it leaves unreached is below ``min_px`` (joined to it as a tiny part).
+    Growth is local: a window 13 px around a part gives its pixels the labels of the whole
+    mask."""
+    held = []
+    for lid, x, y, bw, bh in boxes:  # a few per window
+        win = np.s_[max(y - 13, 0) : y + bh + 13, max(x - 13, 0) : x + bw + 13]
+        reach = grow_labels(seed_lab[win], mask[win], 12)[level_lab[win] == lid]
+        if np.unique(reach[reach > 0]).size == 1 and (reach == 0).sum() < min_px:
+            held.append(lid)
+    return held
 
 
 def drop_nonplanar(
@@ -482,7 +495,7 @@ def merge_same_material(
     pairs = touching_pairs(labels)
     if not len(pairs):
         return labels
-    f = _sunlit_chroma(labels, rgb, None if units is None else _on_roof(labels, *units))
+    f = _sunlit_chroma(labels, rgb, units)
     a, b = pairs[:, 0], pairs[:, 1]
     dist = np.linalg.norm(f[a] - f[b], axis=1)
     if shadow is not None and pitched is not None:
@@ -682,22 +695,12 @@ def _merge_close(
     return merge_pairs(labels, pairs[d < max_distance])
 
 
-def _on_roof(labels: np.ndarray, ndsm: np.ndarray, step_m: float) -> np.ndarray:
-    """Bool mask of the labelled pixels more than ``step_m`` above their label's median nDSM."""
-    n = int(labels.max()) + 1
-    idx = np.flatnonzero(labels)
-    flat = labels.ravel()[idx]
-    z = np.nan_to_num(np.asarray(ndsm, np.float64).ravel()[idx], nan=0.0)
-    out = np.zeros(labels.size, bool)
-    out[idx] = z > _label_quantile(flat, z, 0.5, fill=0.0, n=n)[flat] + step_m
-    return out.reshape(labels.shape)
-
-
 def _sunlit_chroma(
-    labels: np.ndarray, rgb: np.ndarray, skip: np.ndarray | None = None
+    labels: np.ndarray, rgb: np.ndarray, units: tuple[np.ndarray, float] | None = None
 ) -> np.ndarray:
     """(n, 3) chromaticity per label: the per-channel median over its pixels at least as
-    bright as its mean, normalised to sum 1; pixels where ``skip`` is True are left out.
+    bright as its mean, normalised to sum 1. With ``units`` ``(ndsm, step_m)``, pixels more
+    than ``step_m`` above their label's median nDSM (structures on the roof) are left out.
 
     Cast shadows are darker and tinted by the sky; the brighter half of a part is sunlit. The
     median, not the mean: rooftop units, skylights and stair houses (often white, or of
@@ -707,11 +710,14 @@ def _sunlit_chroma(
     split more buildings on validation seeds 1903 and 2000-2004.)
     """
     n = int(labels.max()) + 1
-    if skip is not None:
-        labels = np.where(skip, 0, labels)
     # building pixels only (a fraction of the window); label 0 gets chroma 0 as before
     idx = np.flatnonzero(labels)
     flat = labels.ravel()[idx]
+    if units is not None:
+        ndsm, step_m = units
+        z = np.nan_to_num(np.asarray(ndsm, np.float64).ravel()[idx], nan=0.0)
+        roof = z <= _label_quantile(flat, z, 0.5, fill=0.0, n=n)[flat] + step_m
+        idx, flat = idx[roof], flat[roof]
     rgb = np.nan_to_num(np.asarray(rgb).reshape(3, -1)[:, idx].astype(np.float32), nan=0.0)
     bright = rgb.sum(0)
     counts = np.maximum(np.bincount(flat, minlength=n), 1)
