@@ -9,7 +9,7 @@ import shapely
 from shapely.geometry import Polygon, box
 
 from pipeline.segmentation.ids import building_ids
-from pipeline.segmentation.seams import in_core, resolve_seams, separate_overlaps
+from pipeline.segmentation.seams import in_core, resolve_seams, share_walls
 
 CORE_A = (0.0, 0.0, 100.0, 100.0)  # tile A: x 0-100
 CORE_B = (100.0, 0.0, 200.0, 100.0)  # tile B: x 100-200
@@ -185,21 +185,68 @@ def test_sample_seed_502_l_shaped_building_across_a_seam_is_found(tmp_path) -> N
     covered = shapely.area(shapely.intersection(gdf.geometry.values, ell)).sum() / ell.area
     assert covered > 0.9
     # and nothing twice: no two footprints overlap, not even along a shared wall (before
-    # separate_overlaps, touching buildings' regularised outlines overlapped by up to 1.27 m2)
+    # share_walls, touching buildings' regularised outlines overlapped by up to 1.27 m2), and
+    # touching footprints share their walls vertex for vertex
     g = gdf.geometry.values
     i, j = shapely.STRtree(g).query(g, predicate="intersects")
     m = i < j
-    assert (shapely.area(shapely.intersection(g[i[m]], g[j[m]])) < 0.01).all()
+    assert (shapely.area(shapely.intersection(g[i[m]], g[j[m]])) < 1e-6).all()
+    assert shapely.coverage_is_valid(g)
 
 
-def test_separate_overlaps_takes_the_shared_strip_from_the_smaller_footprint() -> None:
+def test_share_walls_takes_the_shared_strip_from_the_smaller_footprint() -> None:
     big = shapely.box(0, 0, 20, 10)
     small = shapely.box(19.9, 0, 30, 10)  # its wall landed 0.1 m inside the big one
     apart = shapely.box(40, 0, 50, 10)
     touching = shapely.box(30, 0, 35, 10)  # shares the small one's wall exactly
-    out = separate_overlaps(np.array([big, small, apart, touching]))
+    out = share_walls(np.array([big, small, apart, touching]), 0.5)
     assert out[0].equals(big) and out[2].equals(apart) and out[3].equals(touching)
     assert (
         abs(out[1].area - 100.0) < 1e-6
         and shapely.area(shapely.intersection(out[0], out[1])) < 1e-9
     )
+    assert shapely.coverage_is_valid(out)
+
+
+def test_share_walls_closes_the_wedge_between_touching_footprints() -> None:
+    # regularised one by one, two walls of one party wall meet at the bottom and lie 0.4 m
+    # apart at the top: the smaller footprint takes the 2 m2 wedge, the larger keeps its wall
+    big = shapely.box(0, 0, 20, 10)
+    wedge = shapely.Polygon([(20, 0), (30, 0), (30, 10), (20.4, 10)])
+    near = shapely.box(40.3, 0, 50, 10)  # 0.3 m from `apart`, touching nothing: a real gap
+    apart = shapely.box(30.5, 0, 40, 10)
+    out = share_walls(np.array([big, wedge, apart, near]), 0.5)
+    assert out[0].equals(big) and out[2].equals(apart) and out[3].equals(near)
+    assert abs(out[1].area - 100.0) < 1e-6
+    assert shapely.coverage_is_valid(out[:2], gap_width=0.5)
+    assert not shapely.coverage_is_valid(np.array([big, wedge]), gap_width=0.5)
+    # where the gap is wider than max_gap_m it stays: of a wedge opening to 1 m, at most the
+    # 1.25 m2 below 0.5 m of width is taken
+    wide = shapely.Polygon([(20, 0), (30, 0), (30, 10), (21, 10)])
+    out = share_walls(np.array([big, wide]), 0.5)[1]
+    assert wide.area < out.area < wide.area + 1.25
+    assert not out.intersects(shapely.box(20, 6, 20.55, 10))
+
+
+def test_share_walls_on_pixel_outlines_whose_buffers_meet_along_a_line() -> None:
+    # two unregularised 0.5 m staircase outlines (Montpellier, model alone) that touch along
+    # one pixel edge: the intersection of their buffers held a line as well as polygons, which
+    # GEOS's overlay refused ("mixed-dimension") before the zone was made polygonal
+    a = shapely.from_wkt(
+        "POLYGON ((5.25 7.25, 5.25 5.75, 4.75 5.75, 4.75 5.25, 4.25 5.25, 4.25 4.25, 4.75 4.25,"
+        " 4.75 3.75, 5.25 3.75, 5.25 2.25, 5.75 2.25, 5.75 1.75, 6.25 1.75, 6.25 1.25, 7.25 1.25,"
+        " 7.25 1.75, 7.75 1.75, 7.75 2.25, 8.25 2.25, 8.25 3.25, 8.75 3.25, 8.75 3.75, 9.25 3.75,"
+        " 9.25 4.25, 9.75 4.25, 9.75 4.75, 9.25 4.75, 9.25 5.25, 7.75 5.25, 7.75 6.25, 7.25 6.25,"
+        " 7.25 7.25, 5.25 7.25))"
+    )
+    b = shapely.from_wkt(
+        "POLYGON ((7.25 12.25, 7.25 11.25, 6.75 11.25, 6.75 8.75, 6.25 8.75, 6.25 7.75, 5.75 7.75,"
+        " 5.75 7.25, 6.75 7.25, 6.75 7.75, 7.75 7.75, 7.75 7.25, 8.25 7.25, 8.25 6.75, 10.25 6.75,"
+        " 10.25 6.25, 11.75 6.25, 11.75 5.75, 12.25 5.75, 12.25 5.25, 12.75 5.25, 12.75 6.75,"
+        " 12.25 6.75, 12.25 7.75, 11.75 7.75, 11.75 8.25, 11.25 8.25, 11.25 8.75, 10.75 8.75,"
+        " 10.75 9.25, 10.25 9.25, 10.25 9.75, 9.75 9.75, 9.75 10.25, 8.75 10.25, 8.75 10.75,"
+        " 8.25 10.75, 8.25 11.75, 7.75 11.75, 7.75 12.25, 7.25 12.25))"
+    )
+    out = share_walls(np.array([a, b]), 0.5)
+    assert shapely.coverage_is_valid(out) and out[1].equals(b)
+    assert a.area < out[0].area < a.area + 1.0  # the smaller one took the narrow notches

@@ -9,7 +9,8 @@ that part of every building with the most context), and the pieces of one buildi
 neighbouring cores are joined across the seam. No footprint is "owned" by the tile holding its
 centroid or representative point, so a block of any length comes out once and whole, and L-
 or U-shaped buildings whose ``point_on_surface`` jumps between arms (sample seed 502) are no
-special case.
+special case. Last, touching buildings are given one shared wall (:func:`share_walls`), so the
+footprints form a polygon coverage.
 
 All geometry in the working CRS (metres).
 """
@@ -43,40 +44,9 @@ STITCH_GRID_M = 0.001
 #: shared core border).
 SEAM_TOUCH_M = 0.01
 
-
-def separate_overlaps(geoms: np.ndarray) -> np.ndarray:
-    """``geoms`` (polygons, metres) with every overlap between two of them taken from the
-    smaller one (its largest remaining part is kept).
-
-    Touching buildings are outlined one by one (simplified and regularised, each edge moving
-    up to the regularisation tolerance), so their shared wall can land on both sides of the
-    line: a strip a few centimetres wide along it (up to 1.27 m2 on sample seed 502) would
-    be counted twice. The smaller footprint loses it: its wall moves by the strip's width.
-    """
-    if len(geoms) < 2:
-        return geoms
-    i, j = shapely.STRtree(geoms).query(geoms, predicate="overlaps")
-    pair = i < j
-    i, j = i[pair], j[pair]
-    if not len(i):
-        return geoms
-    out = geoms.copy()
-    area = shapely.area(geoms)
-    loser = np.where(area[i] < area[j], i, j)
-    winner = np.where(loser == i, j, i)
-    order = np.argsort(loser, kind="stable")
-    loser, winner = loser[order], winner[order]
-    starts = np.flatnonzero(np.r_[True, loser[1:] != loser[:-1]])
-    for s, e in zip(starts, np.r_[starts[1:], len(loser)], strict=True):  # a few per survey
-        k = int(loser[s])
-        rest = shapely.difference(
-            geoms[k], shapely.union_all(geoms[winner[s:e]]), grid_size=STITCH_GRID_M
-        )
-        parts = shapely.get_parts(_polygonal(np.array([rest]))[0])
-        parts = parts[shapely.get_type_id(parts) == shapely.GeometryType.POLYGON]
-        if len(parts):
-            out[k] = parts[int(np.argmax(shapely.area(parts)))]
-    return out
+#: Footprints per call of GEOS's coverage cleaner in :func:`share_walls` (whole groups of
+#: touching footprints per call; its cost grows faster than linearly with the input).
+CLEAN_BATCH = 1000
 
 
 def in_core(points: np.ndarray, core_bounds: BBox) -> np.ndarray:
@@ -104,12 +74,92 @@ def _polygonal(geoms: np.ndarray) -> np.ndarray:
     return out
 
 
+def share_walls(geoms: np.ndarray, max_gap_m: float) -> np.ndarray:
+    """``geoms`` (polygons, metres) as a polygon coverage: touching footprints share one wall.
+
+    Touching buildings are outlined one by one (simplified and regularised, each edge moving
+    up to the regularisation tolerance), so their shared wall lands on both sides of the
+    line: strips both claim (up to 1.27 m2 on sample seed 502) and wedge-shaped gaps between
+    them (up to 6.3 m2 on validation seed 502). For every two footprints that touch (within
+    ``SEAM_TOUCH_M``), the smaller footprint's wall is moved onto the larger's:
+
+    * the gap between them narrower than ``max_gap_m`` (what a morphological closing of the
+      pair by ``max_gap_m / 2`` fills, within ``max_gap_m`` of both) goes to the smaller;
+    * then GEOS's coverage cleaner gives every overlap to the larger (``max_area``) and
+      makes the shared edges identical, vertex for vertex.
+
+    Footprints that touch no other are returned as they are. A polygon that falls apart keeps
+    its largest part.
+    """
+    n = len(geoms)
+    if n < 2:
+        return geoms
+    i, j = shapely.STRtree(geoms).query(geoms, predicate="dwithin", distance=SEAM_TOUCH_M)
+    pair = i < j
+    i, j = i[pair], j[pair]
+    if not len(i):
+        return geoms
+    out = geoms.copy()
+    if max_gap_m > 0:
+        grid = STITCH_GRID_M
+        union = _polygonal(shapely.union(geoms[i], geoms[j], grid_size=grid))
+        r = max_gap_m / 2.0  # a closing by r fills what is narrower than 2 r
+        closed = shapely.buffer(union, r, join_style="mitre")
+        closed = shapely.buffer(closed, -r, join_style="mitre")
+        reach = shapely.buffer(geoms, max_gap_m, join_style="mitre")
+        near = _polygonal(shapely.intersection(reach[i], reach[j]))
+        gap = _polygonal(shapely.difference(closed, union, grid_size=grid))
+        gap = _polygonal(shapely.intersection(gap, near, grid_size=grid))
+        has = shapely.area(gap) > STITCH_GRID_M**2
+        area = shapely.area(geoms)
+        taker = np.where(area[i] < area[j], i, j)[has]
+        order = np.argsort(taker, kind="stable")
+        taker, gap = taker[order], gap[has][order]
+        # most takers take one gap: united in one vectorised call; takers of several, a few
+        first = np.r_[True, taker[1:] != taker[:-1]][: len(taker)]
+        one = first & np.r_[first[1:], True][: len(taker)]
+        out[taker[one]] = _largest(
+            shapely.union(out[taker[one]], gap[one], grid_size=grid), out[taker[one]]
+        )
+        for k in np.unique(taker[~one]):
+            pieces = np.concatenate([out[[k]], gap[taker == k]])
+            out[[k]] = _largest(np.array([shapely.union_all(pieces, grid_size=grid)]), out[[k]])
+    # clean groups of touching footprints (independent of each other) in batches of about
+    # CLEAN_BATCH footprints: the cleaner's cost grows faster than linearly with its input
+    _, group = connected_components(
+        coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)), directed=False
+    )
+    touching = np.unique(np.r_[i, j])
+    touching = touching[np.argsort(group[touching], kind="stable")]
+    starts = np.r_[True, group[touching][1:] != group[touching][:-1]]
+    # a group belongs to the batch its first footprint falls in
+    batch = np.maximum.accumulate(np.where(starts, np.arange(len(touching)) // CLEAN_BATCH, 0))
+    for b in np.unique(batch):
+        idx = touching[batch == b]
+        cleaned = shapely.coverage_clean(
+            out[idx], snapping_distance=STITCH_GRID_M, merge_strategy="max_area"
+        )
+        out[idx] = _largest(cleaned, out[idx])
+    return out
+
+
+def _largest(geoms: np.ndarray, default: np.ndarray) -> np.ndarray:
+    """The largest polygon of each geometry (``default``'s where it has none)."""
+    out = geoms.copy()
+    for k in np.flatnonzero(shapely.get_type_id(out) != shapely.GeometryType.POLYGON):
+        parts = shapely.get_parts(out[k])
+        parts = parts[shapely.get_type_id(parts) == shapely.GeometryType.POLYGON]
+        out[k] = parts[int(np.argmax(shapely.area(parts)))] if len(parts) else default[k]
+    return out
+
+
 def resolve_seams(
     frames: Sequence[gpd.GeoDataFrame],
     cores: Sequence[BBox],
     windows: Sequence[BBox],
     *,
     min_area_m2: float = 15.0,
+    wall_gap_m: float = 0.5,
 ) -> gpd.GeoDataFrame:
     """One footprint per building from the tiles' frames (working CRS, metres).
 
@@ -126,13 +176,14 @@ def resolve_seams(
        the footprint's part there is added: a building is not cut at a seam.
     4. Each group's pieces are united on a ``STITCH_GRID_M`` grid; separate parts of at least
        ``min_area_m2`` are footprints of their own, smaller ones go.
-    5. Where two buildings' outlines overlap, the smaller gives the overlap up
-       (:func:`separate_overlaps`).
+    5. Touching buildings share one wall: the smaller footprint gives up its overlaps with
+       the larger and takes the gaps narrower than ``wall_gap_m`` between them
+       (:func:`share_walls`), so the footprints form a polygon coverage.
 
-    A building that lies in one core keeps its tile's outline unchanged. Ids derive from the
-    geometry, so reruns and a changed neighbouring tile give the same ids; ``area_m2`` is
-    recomputed, ``confidence`` is area-weighted over the pieces, the other columns come from
-    the largest piece. Returns the frames' columns without ``owned``.
+    A building that lies in one core and touches no other keeps its tile's outline unchanged.
+    Ids derive from the geometry, so reruns and a changed neighbouring tile give the same ids;
+    ``area_m2`` is recomputed, ``confidence`` is area-weighted over the pieces, the other
+    columns come from the largest piece. Returns the frames' columns without ``owned``.
     """
     if not len(frames) == len(cores) == len(windows):
         raise ValueError("resolve_seams needs one core and one window per frame")
@@ -211,7 +262,8 @@ def resolve_seams(
         out_geoms += list(polys[keep])
         out_conf += [float(np.average(conf[src[s:e]], weights=w))] * int(keep.sum())
     out = allf.iloc[rows].reset_index(drop=True)
-    out = gpd.GeoDataFrame(out, geometry=list(separate_overlaps(np.array(out_geoms))), crs=crs)
+    walls = share_walls(np.array(out_geoms), wall_gap_m)
+    out = gpd.GeoDataFrame(out, geometry=list(walls), crs=crs)
     if rows:
         g = out.geometry.to_numpy()
         out["id"] = building_ids(list(g))  # ties between tiles' outlines settled once, here

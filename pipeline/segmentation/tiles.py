@@ -76,6 +76,12 @@ def segment_arrays(
             int(tile.core.row_off) : int(tile.core.row_off + tile.core.height),
             int(tile.core.col_off) : int(tile.core.col_off + tile.core.width),
         ] = p[r0 : r0 + int(c.height), c0 : c0 + int(c.width)]
-    gdf = resolve_seams(frames, cores, windows, min_area_m2=params.min_area_m2)
+    gdf = resolve_seams(
+        frames,
+        cores,
+        windows,
+        min_area_m2=params.min_area_m2,
+        wall_gap_m=params.regularise_tolerance_m,
+    )
     gdf = gpd.GeoDataFrame(gdf, crs=crs)
     return gdf, prob

@@ -200,14 +200,18 @@ def segment_merge(
     crs_wkt: str,
     out_path: str,
     min_area_m2: float = 15.0,
+    wall_gap_m: float = 0.5,
 ) -> dict[str, Any]:
     """Task: one footprint layer from the tiles' GeoJSON files, stitched along the tile cores
-    (``cores``/``windows``: each tile's core and padded bounds, working CRS)."""
+    (``cores``/``windows``: each tile's core and padded bounds, working CRS); touching
+    footprints share their walls (gaps up to ``wall_gap_m`` metres closed)."""
     from pipeline.segmentation.seams import resolve_seams
 
     frames = [gpd.read_file(t).set_crs(crs_wkt, allow_override=True) for t in tiles]
     if any(len(f) for f in frames):
-        merged = resolve_seams(frames, cores, windows, min_area_m2=min_area_m2)
+        merged = resolve_seams(
+            frames, cores, windows, min_area_m2=min_area_m2, wall_gap_m=wall_gap_m
+        )
     else:
         merged = gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs_wkt)
     merged = merged.set_crs(crs_wkt, allow_override=True)[COLUMNS]
@@ -369,6 +373,8 @@ class SegmentStage:
                     "crs_wkt": grid.crs,
                     "out_path": str(ctx.out_dir / OUTPUT),
                     "min_area_m2": stage.min_area_m2,
+                    # the regularisation moves each wall up to this: the gaps it opens
+                    "wall_gap_m": stage.regularise_tolerance_m,
                 },
                 outputs=(OUTPUT,),
                 inputs=tuple(ctx.out_dir / f for f in feet.values()),
