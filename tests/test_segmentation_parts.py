@@ -154,6 +154,33 @@ def test_regularise_snaps_noisy_rotated_rectangle_within_tolerance() -> None:
     assert math.degrees(dominant_orientation(coords)) == pytest.approx(23, abs=0.5)
 
 
+def test_regularise_keeps_the_axes_of_a_rectangle_with_corner_notches() -> None:
+    # the segment stage's labels of a 13.2 m x 11.2 m block (seen on a synthetic test): two
+    # corners lack a pixel or two; the simplification then ends the west edge on notch pixels,
+    # its edges tilt by 0.4-1 degrees, and so did the dominant orientation the outline was
+    # squared to (rotated 0.4 degrees: 2.23 m2 off the block). The pixel outline's rectangle
+    # keeps the axes. Left: the west edge's offset, the mean of the tilted edge (0.1 m inside).
+    lab = np.zeros((132, 152), np.int32)
+    lab[10:122, 10:142] = 1
+    lab[10, 10:12] = 0  # north-west corner: 2 px
+    lab[120, 10] = 0  # south-west corner: a staircase of 3 px
+    lab[121, 10:12] = 0
+    t = Affine(0.1, 0, 1000, 0, -0.1, 2000)
+    truth = box(1001.0, 1987.8, 1014.2, 1999.0)
+    (poly,), _ = outlines(
+        lab,
+        t,
+        simplify_m=0.2,
+        regularise_outline=True,
+        tolerance_m=0.5,
+        right_angle_tolerance_deg=15,
+    )
+    coords = np.asarray(poly.exterior.coords)
+    ang = np.mod(np.degrees(np.arctan2(*np.diff(coords, axis=0)[:, ::-1].T)), 90)
+    assert np.all((ang < 1e-6) | (ang > 90 - 1e-6))  # axis-aligned
+    assert shapely.area(shapely.symmetric_difference(poly, truth)) < 1.8
+
+
 def test_regularise_refuses_to_move_edges_beyond_tolerance() -> None:
     tri = Polygon([(0, 0), (10, 0), (5, 3)])  # no right angles anywhere
     out = regularise(tri, tolerance_m=0.1, right_angle_tolerance_deg=45)

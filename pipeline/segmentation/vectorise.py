@@ -1,12 +1,15 @@
 """Polygonise instance labels, simplify, and regularise outlines (working CRS, metres).
 
-Regularisation (per polygon): the dominant orientation is the length-weighted circular mean of
-the edge directions modulo 90 degrees. Edges within ``right_angle_tolerance_deg`` of that axis
-or its perpendicular are snapped to it (each edge keeps its length-weighted mean offset along
-the normal); other edges shorter than twice the tolerance are dropped (cut corners);
-consecutive parallel edges merge; vertices become the intersections of
-consecutive edge lines. The result is kept only if it is valid and its Hausdorff distance to the
-simplified outline is at most ``regularise_tolerance_m`` -- no edge moves farther than that.
+Regularisation (per polygon), for each of two axes: the dominant orientation (the
+length-weighted circular mean of the simplified edges' directions modulo 90 degrees) and the
+orientation of the pixel outline's minimum rotated rectangle. Edges within
+``right_angle_tolerance_deg`` of the axis or its perpendicular are snapped to it (each edge
+keeps its length-weighted mean offset along the normal); other edges shorter than twice the
+tolerance are dropped (cut corners); consecutive parallel edges merge; vertices become the
+intersections of consecutive edge lines. A result counts only if it is valid and its Hausdorff
+distance to the pixel outline is at most ``regularise_tolerance_m`` -- no edge moves farther
+than that; of the two, the one with the smaller symmetric difference to the pixel outline is
+kept.
 """
 
 from __future__ import annotations
@@ -115,6 +118,15 @@ def _regularise_ring(
     return np.vstack([res, res[:1]])
 
 
+def rectangle_orientation(poly: Polygon) -> float:
+    """Orientation of the minimum rotated rectangle of ``poly``, radians in [0, pi/2)."""
+    r = np.asarray(shapely.oriented_envelope(poly).exterior.coords)
+    if len(r) < 3:
+        return 0.0
+    d = r[1] - r[0]
+    return float(np.mod(math.atan2(d[1], d[0]), math.pi / 2))
+
+
 def regularise(
     poly: Polygon,
     *,
@@ -125,25 +137,38 @@ def regularise(
     """Right-angled outline of ``poly`` if it stays within ``tolerance_m`` of ``reference``.
 
     ``reference`` (default ``poly``) is the unsimplified outline; otherwise ``poly`` is
-    returned unchanged.
+    returned unchanged. Two axes are tried, the dominant orientation of ``poly``'s edges and
+    the orientation of ``reference``'s minimum rotated rectangle, and the outline closer to
+    ``reference`` (smaller symmetric difference) is kept: the simplification of a pixel
+    outline can end an edge on a notch pixel at a corner, which tilts its edges and so their
+    dominant orientation (by 0.4 degrees on a 13 m x 11 m rectangle with two 0.2 m notches).
     """
+    ref = reference or poly
     ext = np.asarray(poly.exterior.coords)
-    theta = dominant_orientation(ext)
     tol = math.radians(right_angle_tolerance_deg)
     short = 2.0 * tolerance_m
-    new_ext = _regularise_ring(ext, theta, tol, short)
-    if new_ext is None:
-        return poly
-    holes = []
-    for ring in poly.interiors:
-        r = _regularise_ring(np.asarray(ring.coords), theta, tol, short)
-        holes.append(r if r is not None else np.asarray(ring.coords))
-    cand = Polygon(new_ext, holes)
-    if not cand.is_valid or cand.is_empty:
-        return poly
-    if shapely.hausdorff_distance(cand, reference or poly) > tolerance_m:
-        return poly
-    return cand
+    best, best_err = poly, math.inf
+    thetas = [dominant_orientation(ext)]
+    theta_rect = rectangle_orientation(ref)
+    if abs(theta_rect - thetas[0]) > 1e-9:
+        thetas.append(theta_rect)
+    for theta in thetas:
+        new_ext = _regularise_ring(ext, theta, tol, short)
+        if new_ext is None:
+            continue
+        holes = []
+        for ring in poly.interiors:
+            r = _regularise_ring(np.asarray(ring.coords), theta, tol, short)
+            holes.append(r if r is not None else np.asarray(ring.coords))
+        cand = Polygon(new_ext, holes)
+        if not cand.is_valid or cand.is_empty:
+            continue
+        if shapely.hausdorff_distance(cand, ref) > tolerance_m:
+            continue
+        err = shapely.area(shapely.symmetric_difference(cand, ref))
+        if err < best_err:
+            best, best_err = cand, err
+    return best
 
 
 def outlines(
