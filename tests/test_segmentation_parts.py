@@ -25,7 +25,12 @@ from pipeline.segmentation.ids import building_ids
 from pipeline.segmentation.infer import hann_weight, predict, window_starts
 from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.resample import to_model_grid, to_window_grid
-from pipeline.segmentation.vectorise import dominant_orientation, outlines, regularise
+from pipeline.segmentation.vectorise import (
+    dominant_orientation,
+    outline_misfit,
+    outlines,
+    regularise,
+)
 
 
 def test_layers_and_channels() -> None:
@@ -179,6 +184,22 @@ def test_regularise_keeps_the_axes_of_a_rectangle_with_corner_notches() -> None:
     ang = np.mod(np.degrees(np.arctan2(*np.diff(coords, axis=0)[:, ::-1].T)), 90)
     assert np.all((ang < 1e-6) | (ang > 90 - 1e-6))  # axis-aligned
     assert shapely.area(shapely.symmetric_difference(poly, truth)) < 1.8
+
+
+def test_outline_misfit_is_the_mean_distance_between_boundaries() -> None:
+    # a courtyard block against one whose walls all moved 0.2 m out (the courtyard grew):
+    # every sample of the reference's boundary lies 0.2 m from the candidate's
+    hole = Polygon([(6, 4), (14, 4), (14, 8), (6, 8)])
+    ref = Polygon([(0, 0), (20, 0), (20, 12), (0, 12)], [hole.exterior.coords])
+    outer = Polygon(ref.exterior).buffer(0.2, join_style="mitre")
+    moved = Polygon(outer.exterior.coords, [hole.buffer(0.2, join_style="mitre").exterior.coords])
+    tilted = shapely.affinity.rotate(ref, 1.0)
+    misfit = outline_misfit([ref, moved, tilted], ref)
+    assert misfit[0] == pytest.approx(0.0, abs=1e-12)
+    assert misfit[1] == pytest.approx(0.2, abs=1e-9)
+    # it ranks the candidates as their symmetric difference with the reference does
+    sym = [shapely.area(shapely.symmetric_difference(p, ref)) for p in (ref, moved, tilted)]
+    assert np.argsort(misfit).tolist() == np.argsort(sym).tolist()
 
 
 def test_regularise_refuses_to_move_edges_beyond_tolerance() -> None:

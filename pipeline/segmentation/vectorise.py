@@ -8,8 +8,8 @@ keeps its length-weighted mean offset along the normal); other edges shorter tha
 tolerance are dropped (cut corners); consecutive parallel edges merge; vertices become the
 intersections of consecutive edge lines. A result counts only if it is valid and its Hausdorff
 distance to the pixel outline is at most ``regularise_tolerance_m`` -- no edge moves farther
-than that; of the two, the one with the smaller symmetric difference to the pixel outline is
-kept.
+than that; of the two, the one whose boundary lies closer to the pixel outline's (mean
+distance of points every 0.1 m along it) is kept.
 """
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ import shapely
 from affine import Affine
 from scipy import ndimage
 from shapely.geometry import Polygon
+
+MISFIT_SAMPLE_M = 0.1  # spacing of the outline samples that pick between two regularisations
 
 
 def polygonise(labels: np.ndarray, transform: Affine) -> tuple[list[Polygon], np.ndarray]:
@@ -139,7 +141,7 @@ def regularise(
     ``reference`` (default ``poly``) is the unsimplified outline; otherwise ``poly`` is
     returned unchanged. Two axes are tried, the dominant orientation of ``poly``'s edges and
     the orientation of ``reference``'s minimum rotated rectangle, and the outline closer to
-    ``reference`` (smaller symmetric difference) is kept: the simplification of a pixel
+    ``reference`` (smaller ``outline_misfit``) is kept: the simplification of a pixel
     outline can end an edge on a notch pixel at a corner, which tilts its edges and so their
     dominant orientation (by 0.4 degrees on a 13 m x 11 m rectangle with two 0.2 m notches).
     """
@@ -147,11 +149,11 @@ def regularise(
     ext = np.asarray(poly.exterior.coords)
     tol = math.radians(right_angle_tolerance_deg)
     short = 2.0 * tolerance_m
-    best, best_err = poly, math.inf
     thetas = [dominant_orientation(ext)]
     theta_rect = rectangle_orientation(ref)
     if abs(theta_rect - thetas[0]) > 1e-9:
         thetas.append(theta_rect)
+    cands: list[Polygon] = []
     for theta in thetas:
         new_ext = _regularise_ring(ext, theta, tol, short)
         if new_ext is None:
@@ -161,14 +163,40 @@ def regularise(
             r = _regularise_ring(np.asarray(ring.coords), theta, tol, short)
             holes.append(r if r is not None else np.asarray(ring.coords))
         cand = Polygon(new_ext, holes)
-        if not cand.is_valid or cand.is_empty:
-            continue
-        if shapely.hausdorff_distance(cand, ref) > tolerance_m:
-            continue
-        err = shapely.area(shapely.symmetric_difference(cand, ref))
-        if err < best_err:
-            best, best_err = cand, err
-    return best
+        if (
+            cand.is_valid
+            and not cand.is_empty
+            and shapely.hausdorff_distance(cand, ref) <= tolerance_m
+        ):
+            cands.append(cand)
+    if len(cands) < 2:
+        return cands[0] if cands else poly
+    return cands[int(np.argmin(outline_misfit(cands, ref)))]
+
+
+def outline_misfit(polys: list[Polygon], reference: Polygon) -> np.ndarray:
+    """Mean distance (m) from ``reference``'s boundary to each of ``polys``' boundaries.
+
+    ``reference``'s boundary is sampled every ``MISFIT_SAMPLE_M``. The mean ranks candidates
+    as their symmetric-difference area with ``reference`` would, at a fraction of an
+    overlay's cost (pixel outlines have hundreds of vertices, regularised ones a dozen).
+    """
+    xy = shapely.get_coordinates(shapely.segmentize(reference.boundary, MISFIT_SAMPLE_M))
+    starts, ends = [], []
+    for poly in polys:
+        for ring in (poly.exterior, *poly.interiors):
+            c = np.asarray(ring.coords)
+            starts.append(c[:-1])
+            ends.append(c[1:])
+    counts = [sum(len(r.coords) - 1 for r in (p.exterior, *p.interiors)) for p in polys]
+    a = np.concatenate(starts)
+    ab = np.concatenate(ends) - a
+    # squared distance of every sample (rows) to every segment (columns)
+    dx, dy = xy[:, :1] - a[:, 0], xy[:, 1:] - a[:, 1]
+    t = np.clip((dx * ab[:, 0] + dy * ab[:, 1]) / np.maximum((ab * ab).sum(1), 1e-18), 0.0, 1.0)
+    d2 = (dx - t * ab[:, 0]) ** 2 + (dy - t * ab[:, 1]) ** 2
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    return np.sqrt(np.minimum.reduceat(d2, first, axis=1)).mean(axis=0)
 
 
 def outlines(
