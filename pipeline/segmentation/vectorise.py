@@ -178,8 +178,8 @@ def outline_misfit(polys: list[Polygon], reference: Polygon) -> np.ndarray:
     """Mean distance (m) from ``reference``'s boundary to each of ``polys``' boundaries.
 
     ``reference``'s boundary is sampled every ``MISFIT_SAMPLE_M``. The mean ranks candidates
-    almost always as their symmetric-difference area with ``reference`` would (63 of 65 in
-    ``bench/vectorise.py``, the other two within 0.003 m2), at a fraction of an overlay's
+    almost always as their symmetric-difference area with ``reference`` would (63 of 65
+    notched sample footprints, the other two within 0.003 m2), at a fraction of an overlay's
     cost (pixel outlines have hundreds of vertices, regularised ones a dozen).
     """
     xy = shapely.get_coordinates(shapely.segmentize(reference.boundary, MISFIT_SAMPLE_M))
