@@ -1,5 +1,5 @@
-# Alexandria (USA): DSM, DTM and building records read in place from ../shared/data/alexandria
-# (its README gives sources, licences and quirks); override the folder with TWIN_SHARED_DATA.
+# Alexandria, read in place from ../shared/data/alexandria (what the files are: that folder's
+# README); TWIN_SHARED_DATA overrides the folder.
 name: alexandria
 inputs:
   dsm: ${TWIN_SHARED_DATA:-../../shared/data}/alexandria/dsm.tif
@@ -10,8 +10,5 @@ tiling:
   overlap_m: 10.0
 stages:
   export:
-    # NAVD88 heights (EPSG:26918 states none) are orthometric; ECEF needs ellipsoidal ones. EGM96 (Debian proj-data, on PROJ's
-    # search path) approximates the national geoid to within about a metre; give the
-    # national grid here when you have it.
-    geoid_grid: egm96_15.gtx
+    geoid_grid: egm96_15.gtx  # heights are orthometric (NAVD88); see docs/export.md
 output: ../out/alexandria

@@ -1,5 +1,5 @@
-# Delft (the Netherlands): AHN3 LAZ and BGT records read in place from ../shared/data/delft
-# (its README gives sources, licences and quirks); override the folder with TWIN_SHARED_DATA.
+# Delft, read in place from ../shared/data/delft (what the files are: that folder's README);
+# TWIN_SHARED_DATA overrides the folder.
 name: delft
 inputs:
   point_clouds:
@@ -14,8 +14,5 @@ tiling:
   overlap_m: 10.0
 stages:
   export:
-    # NAP heights are orthometric; ECEF needs ellipsoidal ones. EGM96 (Debian proj-data, on PROJ's
-    # search path) approximates the national geoid to within about a metre; give the
-    # national grid here when you have it.
-    geoid_grid: egm96_15.gtx
+    geoid_grid: egm96_15.gtx  # heights are orthometric (NAP); see docs/export.md
 output: ../out/delft
