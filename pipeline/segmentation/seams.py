@@ -100,13 +100,15 @@ def share_walls(geoms: np.ndarray, max_gap_m: float) -> np.ndarray:
     if not len(i):
         return geoms
     out = geoms.copy()
+    touching = np.unique(np.r_[i, j])
     if max_gap_m > 0:
         grid = STITCH_GRID_M
         union = _polygonal(shapely.union(geoms[i], geoms[j], grid_size=grid))
         r = max_gap_m / 2.0  # a closing by r fills what is narrower than 2 r
         closed = shapely.buffer(union, r, join_style="mitre")
         closed = shapely.buffer(closed, -r, join_style="mitre")
-        reach = shapely.buffer(geoms, max_gap_m, join_style="mitre")
+        reach = np.empty(n, dtype=object)  # only footprints in a pair need their reach
+        reach[touching] = shapely.buffer(geoms[touching], max_gap_m, join_style="mitre")
         near = _polygonal(shapely.intersection(reach[i], reach[j]))
         gap = _polygonal(shapely.difference(closed, union, grid_size=grid))
         gap = _polygonal(shapely.intersection(gap, near, grid_size=grid))
@@ -129,7 +131,6 @@ def share_walls(geoms: np.ndarray, max_gap_m: float) -> np.ndarray:
     _, group = connected_components(
         coo_matrix((np.ones(len(i)), (i, j)), shape=(n, n)), directed=False
     )
-    touching = np.unique(np.r_[i, j])
     touching = touching[np.argsort(group[touching], kind="stable")]
     starts = np.r_[True, group[touching][1:] != group[touching][:-1]]
     # a group belongs to the batch its first footprint falls in

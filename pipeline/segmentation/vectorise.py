@@ -183,15 +183,10 @@ def outline_misfit(polys: list[Polygon], reference: Polygon) -> np.ndarray:
     cost (pixel outlines have hundreds of vertices, regularised ones a dozen).
     """
     xy = shapely.get_coordinates(shapely.segmentize(reference.boundary, MISFIT_SAMPLE_M))
-    starts, ends = [], []
-    for poly in polys:
-        for ring in (poly.exterior, *poly.interiors):
-            c = np.asarray(ring.coords)
-            starts.append(c[:-1])
-            ends.append(c[1:])
-    counts = [sum(len(r.coords) - 1 for r in (p.exterior, *p.interiors)) for p in polys]
-    a = np.concatenate(starts)
-    ab = np.concatenate(ends) - a
+    rings = [[np.asarray(r.coords) for r in (p.exterior, *p.interiors)] for p in polys]
+    a = np.concatenate([r[:-1] for rs in rings for r in rs])
+    ab = np.concatenate([np.diff(r, axis=0) for rs in rings for r in rs])
+    counts = [sum(len(r) - 1 for r in rs) for rs in rings]
     # squared distance of every sample (rows) to every segment (columns)
     dx, dy = xy[:, :1] - a[:, 0], xy[:, 1:] - a[:, 1]
     t = np.clip((dx * ab[:, 0] + dy * ab[:, 1]) / np.maximum((ab * ab).sum(1), 1e-18), 0.0, 1.0)
