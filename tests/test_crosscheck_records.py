@@ -215,6 +215,35 @@ def test_osm_xml_ways_and_multipolygon(tmp_path: Path) -> None:
     assert 0.6 * outer.area < rel.area < 0.9 * outer.area  # the courtyard is cut out
 
 
+def test_osm_pbf_reads_like_osm_xml(tmp_path: Path) -> None:
+    """The same data as PBF (what Geofabrik and planet extracts ship) gives the same records."""
+    osmium = pytest.importorskip("osmium", reason="pyosmium writes the PBF fixture (dev extra)")
+    xml = tmp_path / "city.osm"
+    xml.write_text(OSM_XML)
+    pbf = tmp_path / "city.osm.pbf"
+    writer = osmium.SimpleWriter(str(pbf))
+    try:
+        for obj in osmium.FileProcessor(str(xml)):
+            writer.add(obj)
+    finally:
+        writer.close()
+    assert pbf.read_bytes()[4:15] == b"\n\tOSMHeader"  # a PBF blob header, not XML
+    from_xml = read_records(xml, mapping=RecordsMapping(), working_crs=UTM)
+    from_pbf = read_records(pbf, mapping=RecordsMapping(), working_crs=UTM)
+    a = from_xml.frame.set_index("record_id").sort_index()
+    b = from_pbf.frame.set_index("record_id").sort_index()
+    assert list(b.index) == ["relation/200", "way/100"]
+    assert b["record_height"].tolist() == a["record_height"].tolist() == [12.0, 12.0]
+    assert b["height_source"].tolist() == ["levels", "height"]
+    # PBF stores coordinates at 100 nanodegrees, as the XML fixture writes them
+    assert shapely.equals_exact(
+        np.array(a.geometry.tolist()), np.array(b.geometry.tolist()), tolerance=0.02
+    ).all()
+    assert from_pbf.summary.driver == "OSM"
+    assert from_pbf.summary.height_unparseable == 1
+    assert from_pbf.summary.not_building_dropped == 1
+
+
 def test_mapping_forbids_unknown_keys() -> None:
     with pytest.raises(ValidationError):
         RecordsMapping(heigth_field="x")  # type: ignore[call-arg]
