@@ -32,6 +32,11 @@ class UserInputError(PipelineError, ValueError):
         self.detail = message
         super().__init__(self._format())
 
+    def __reduce__(self) -> tuple:
+        # rebuilt without calling __init__: subclasses take other arguments (MissingChannelError
+        # wants the channel and the layers), and a task's error crosses to the client pickled
+        return _rebuild_user_error, (type(self), self.args, dict(self.__dict__))
+
     def _format(self) -> str:
         where = []
         if self.path:
@@ -40,6 +45,22 @@ class UserInputError(PipelineError, ValueError):
             where.append(self.field)
         prefix = ": ".join(where)
         return f"{prefix}: {self.detail}" if prefix else self.detail
+
+
+def _rebuild_user_error(
+    cls: type[UserInputError], args: tuple, state: dict[str, object]
+) -> UserInputError:
+    # the constructor of the instance layout (OSError's for InputIOError, whose MRO lists
+    # ValueError first), without __init__
+    solid = max((b for b in cls.__mro__ if b.__module__ == "builtins"), key=_basicsize)
+    exc = solid.__new__(cls, *args)
+    exc.args = args
+    exc.__dict__.update(state)
+    return exc
+
+
+def _basicsize(cls: type) -> int:
+    return cls.__basicsize__
 
 
 class WorkflowError(UserInputError):

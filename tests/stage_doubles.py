@@ -48,3 +48,50 @@ class TruthFootprints:
             )
         ]
         return StageOutput(artifacts={"buildings": TRUTH_BUILDINGS})
+
+
+def open_vector_or_fail(*, source: str, calls: str, out_path: str) -> dict[str, Any]:
+    """Counts its calls in ``calls``, then opens ``source`` as a vector source, as a task that
+    reads records would: a file OGR does not recognise raises an InputIOError chained from
+    pyogrio's own (whose exceptions do not survive tblib's unpickling)."""
+    import pyogrio
+
+    from pipeline.errors import InputIOError
+
+    with open(calls, "a") as f:
+        f.write("call\n")
+    try:
+        pyogrio.list_layers(source)
+    except pyogrio.errors.DataSourceError as exc:
+        raise InputIOError(f"cannot open as a vector source: {exc}", path=source) from exc
+    Path(out_path).write_text("{}")
+    return {}
+
+
+class BadVectorStage:
+    """After ``tile``: one task that fails on a user's bad vector file (see above)."""
+
+    name = "badvector"
+    depends_on: tuple[str, ...] = ("tile",)
+
+    def __init__(self, source: Path, calls: Path) -> None:
+        self.source, self.calls = source, calls
+
+    def params(self, workflow: object) -> dict[str, Any]:
+        return {}
+
+    def plan(self, ctx: StageContext) -> StagePlan:
+        yield [
+            TaskSpec(
+                name="open",
+                func=open_vector_or_fail,
+                kwargs={
+                    "source": str(self.source),
+                    "calls": str(self.calls),
+                    "out_path": str(ctx.out_dir / "badvector.json"),
+                },
+                outputs=("badvector.json",),
+                inputs=(self.source,),
+            )
+        ]
+        return StageOutput(artifacts={})

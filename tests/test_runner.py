@@ -151,3 +151,61 @@ def test_out_option_overrides_workflow_output(survey: Path, tmp_path: Path) -> N
     assert res.out_dir == (tmp_path / "elsewhere").resolve()
     assert (tmp_path / "elsewhere" / "rasters" / "dsm.tif").is_file()
     assert not (survey.parent / "out").exists()
+
+
+def test_a_task_user_error_reaches_the_caller_once_with_its_type(
+    survey: Path, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """A user error raised in a task arrives as itself (exit code 2 in the CLI), even when it
+    is chained from a library exception that cannot be unpickled; it is not retried, and the
+    workers log no crash."""
+    from stage_doubles import BadVectorStage
+
+    from pipeline.errors import InputIOError
+
+    bad, calls = tmp_path / "records.geojson", tmp_path / "calls.txt"
+    bad.write_text("not,a,vector\n")
+    stages = [*STAGES, BadVectorStage(bad, calls)]
+    with pytest.raises(InputIOError) as exc:
+        run_workflow(survey, OPTS, stages=stages)
+    assert exc.value.path == str(bad) and "cannot open as a vector source" in str(exc.value)
+    assert calls.read_text().count("call") == 1
+    assert "Compute Failed" not in capfd.readouterr().err
+
+
+def test_every_user_error_pickles_with_its_type_message_path_and_field() -> None:
+    """Task errors cross from the workers pickled; subclasses take other __init__ arguments."""
+    import pickle
+
+    import pipeline.ar.three_point
+    import pipeline.ar.twin
+    import pipeline.ar.twin_dtm
+    import pipeline.crosscheck.api
+    import pipeline.crosscheck.records
+    import pipeline.export.geoid
+    import pipeline.heights.quality
+    import pipeline.segmentation  # noqa: F401  (they define the subclasses)
+    from pipeline.segmentation import MissingChannelError
+
+    def subclasses(cls: type) -> list[type]:
+        return [cls] + [s for c in cls.__subclasses__() for s in subclasses(c)]
+
+    classes = subclasses(UserInputError)
+    assert len(classes) >= 15
+    for cls in classes:
+        if cls is MissingChannelError:
+            exc = cls("red", ["ndsm"], model="m/1", card="/m.card.yaml")
+        else:
+            try:
+                exc = cls("what is wrong", path="/in/file.tif", field="band 2")
+            except TypeError:  # another constructor: built as its module does
+                continue
+        back = pickle.loads(pickle.dumps(exc))
+        assert type(back) is cls, cls
+        assert (str(back), back.path, back.field, back.args) == (
+            str(exc),
+            exc.path,
+            exc.field,
+            exc.args,
+        ), cls
+        assert isinstance(back, OSError) == isinstance(exc, OSError)

@@ -11,7 +11,7 @@ from collections.abc import Iterator, Sequence
 from types import TracebackType
 
 from pipeline.errors import UserInputError
-from pipeline.runner.tasks import TaskSpec, execute_task
+from pipeline.runner.tasks import TaskSpec, TaskUserError, execute_task
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +88,9 @@ class DaskExecutor:
     ) -> Iterator[tuple[int, tuple[dict[str, str], dict]]]:
         """Submit ``specs`` and yield ``(index, (output sums, payload))`` as each completes.
 
-        A task's exception is re-raised here with its original type.
+        A task's exception is re-raised here with its original type; a user error
+        (:class:`~pipeline.runner.tasks.TaskUserError`) without the worker's traceback, and
+        after the first one no further result is awaited.
         """
         from distributed import as_completed
 
@@ -108,7 +110,11 @@ class DaskExecutor:
             futures[fut] = i
         try:
             for fut in as_completed(futures):
-                yield futures[fut], fut.result()
+                result = fut.result()
+                if isinstance(result, TaskUserError):
+                    log.debug("task %s failed on its worker:\n%s", fut.key, result.traceback)
+                    raise result.error
+                yield futures[fut], result
         finally:
             pending = [f for f in futures if not f.done()]
             if pending:  # an error or interruption: do not leave work queued on the cluster
