@@ -16,6 +16,7 @@ from pipeline.segmentation import (
     ModelCardError,
     ModelFileError,
     SegmentParams,
+    check_model,
     load_model,
     open_model,
     read_card,
@@ -150,6 +151,49 @@ def test_missing_channel_falls_back_to_rule() -> None:
     assert card.kind == "rule" and session is None
     card, session = select_model(["red", "green", "blue", "ndsm"], DEFAULT_MODEL)
     assert card.name == DEFAULT_MODEL
+
+
+def test_check_model_chooses_as_select_model_and_checks_the_graph(tmp_path: Path) -> None:
+    assert check_model(["ndsm"], DEFAULT_MODEL).kind == "rule"  # the fallback
+    assert check_model(["red", "green", "blue", "ndsm"], DEFAULT_MODEL).name == DEFAULT_MODEL
+    with pytest.raises(MissingChannelError, match="'red'"):
+        check_model(["ndsm"], DEFAULT_MODEL, params=SegmentParams(fallback_model=None))
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(b"not a model")
+    shutil.copy(BUNDLED_CARD, tmp_path / "bad.card.yaml")
+    with pytest.raises(ModelFileError):
+        check_model(["red", "green", "blue", "ndsm"], str(bad))
+
+
+def test_run_stops_before_any_tile_on_a_missing_channel(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """A lidar-style survey (no orthophoto) with the RGB model and no fallback: exit code 2 and
+    one message naming model, card and channel, raised while planning the stage, so no tile
+    task runs (and none is retried on the workers)."""
+    from survey_factory import make_survey
+
+    from pipeline.cli import main
+
+    wf = make_survey(
+        tmp_path / "s",
+        width=60,
+        height=60,
+        stages={
+            "export": {"geoid_grid": "egm96_15.gtx"},
+            "segment": {"model": DEFAULT_MODEL, "fallback_model": None},
+        },
+    )
+    doc = yaml.safe_load(wf.read_text())
+    del doc["inputs"]["orthophoto"]
+    wf.write_text(yaml.safe_dump(doc, sort_keys=False))
+    out = tmp_path / "o"
+    args = ["run", str(wf), "--out", str(out), "--workers", "1", "--stages", "ingest,tile,segment"]
+    assert main(args) == 2
+    err = capfd.readouterr().err  # file descriptor 2: the dask workers' logs too
+    assert "'red'" in err and DEFAULT_MODEL in err and ".card.yaml" in err
+    assert "Compute Failed" not in err and "Traceback" not in err
+    assert (out / "rasters" / "ndsm.tif").exists()  # the stages before it ran
 
 
 def test_segment_window_without_ndsm_or_red_fails_clearly() -> None:

@@ -16,7 +16,7 @@ out once, whole.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
 
 import cv2
@@ -48,7 +48,7 @@ from pipeline.segmentation.infer import LARGE_WINDOW_PX, normalise, predict
 from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.resample import to_model_grid, to_window_grid
 from pipeline.segmentation.seams import in_core
-from pipeline.segmentation.session import load_model
+from pipeline.segmentation.session import load_model, open_model
 from pipeline.segmentation.vectorise import outlines
 
 COLUMNS = ["id", "area_m2", "confidence", "source", "geometry"]
@@ -68,16 +68,44 @@ def select_model(
 ) -> tuple[ModelCard, ort.InferenceSession | None]:
     """The model for a survey with layers ``available`` (``layers_from_rasters`` names).
 
-    Falls back to ``params.fallback_model`` when the model needs a missing channel.
+    Falls back to ``params.fallback_model`` when the model needs a missing channel. The
+    session is cached per process (:func:`load_model`).
 
     Raises
     ------
     MissingChannelError
         A channel is missing and there is no (usable) fallback; names model, card and channel.
     """
-    params = params or SegmentParams()
-    have = set(available)
-    card, session = load_model(model)
+    return _choose(set(available), model, params or SegmentParams(), load_model)
+
+
+def check_model(
+    available: Iterable[str],
+    model: str = "building-rgbn-unet8",
+    *,
+    params: SegmentParams | None = None,
+) -> ModelCard:
+    """The card :func:`select_model` would choose, checked against its graph, keeping no session.
+
+    A pre-flight for the process that plans the tiles: a model file that is not ONNX, a card
+    that does not match its graph or a channel the survey lacks fails once, before any tile
+    runs, instead of in every tile task. Raises what :func:`select_model` raises.
+    """
+
+    def load(name: str) -> tuple[ModelCard, ort.InferenceSession | None]:
+        with open_model(name, threads=1) as (card, _session):
+            return card, None
+
+    return _choose(set(available), model, params or SegmentParams(), load)[0]
+
+
+def _choose(
+    have: set[str],
+    model: str,
+    params: SegmentParams,
+    load: Callable[[str], tuple[ModelCard, ort.InferenceSession | None]],
+) -> tuple[ModelCard, ort.InferenceSession | None]:
+    card, session = load(model)
     missing = [c for c in card.channel_names if not set(_derived_sources(c)) <= have]
     if not missing:
         return card, session
@@ -87,9 +115,8 @@ def select_model(
         raise MissingChannelError(
             missing[0], sorted(have), model=card.source, card=str(resolve_model(model)[1])
         )
-    return select_model(
-        have, params.fallback_model, params=params.model_copy(update={"fallback_model": None})
-    )
+    fallback = params.model_copy(update={"fallback_model": None})
+    return _choose(have, params.fallback_model, fallback, load)
 
 
 #: Clock of the ``profile`` dicts: wall time by default; bench/segment.py sets

@@ -79,6 +79,12 @@ def _read(path: str, window: Window, bands: list[int] | None = None) -> np.ndarr
         return src.read(bands if bands else 1, window=window)
 
 
+def survey_layers(rasters: Mapping[str, str]) -> list[str]:
+    """Layer names a model card's channels draw on, of the working rasters ``rasters``."""
+    spectral = ["red", "green", "blue"] if "ortho" in rasters else []
+    return spectral + [n for n in ("nir", "ndsm", "dsm") if n in rasters]
+
+
 def segment_tile(
     *,
     rasters: Mapping[str, str],
@@ -119,10 +125,7 @@ def segment_tile(
     stage = SegmentStageParams.model_validate(dict(params))
     lib = stage.library_params()
     pwin, cwin = Window(*padded), Window(*core)
-    available = (["red", "green", "blue"] if "ortho" in rasters else []) + [
-        n for n in ("nir", "ndsm", "dsm") if n in rasters
-    ]
-    card, session = select_model(available, stage.model, params=lib)
+    card, session = select_model(survey_layers(rasters), stage.model, params=lib)
     # segment_window reads the DSM only for a dsm_slope channel and NIR only for a nir channel
     # or the NDVI gate: skip decoding them otherwise (the DSM is a third of the window's bytes)
     skip = set()
@@ -325,6 +328,11 @@ class SegmentStage:
             for r in ("ortho", "nir", "ndsm", "dsm", "multi_return", "plane_residual")
             if r in ctx.artifacts
         }
+        from pipeline.segmentation import check_model
+
+        # a model, card or channel mismatch is the same in every tile: found once, here, before
+        # any tile task runs
+        check_model(survey_layers(rasters), stage.model, params=stage.library_params())
         overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
         tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m, stage.min_tile_m)
         tiles = make_tiles(grid, tile_size_m=tile_size, overlap_m=overlap)
