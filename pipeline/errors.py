@@ -52,15 +52,12 @@ def _rebuild_user_error(
 ) -> UserInputError:
     # the constructor of the instance layout (OSError's for InputIOError, whose MRO lists
     # ValueError first), without __init__
-    solid = max((b for b in cls.__mro__ if b.__module__ == "builtins"), key=_basicsize)
+    builtin = (b for b in cls.__mro__ if b.__module__ == "builtins")
+    solid = max(builtin, key=lambda b: b.__basicsize__)
     exc = solid.__new__(cls, *args)
     exc.args = args
     exc.__dict__.update(state)
     return exc
-
-
-def _basicsize(cls: type) -> int:
-    return cls.__basicsize__
 
 
 class WorkflowError(UserInputError):

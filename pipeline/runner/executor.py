@@ -88,9 +88,9 @@ class DaskExecutor:
     ) -> Iterator[tuple[int, tuple[dict[str, str], dict]]]:
         """Submit ``specs`` and yield ``(index, (output sums, payload))`` as each completes.
 
-        A task's exception is re-raised here with its original type; a user error
-        (:class:`~pipeline.runner.tasks.TaskUserError`) without the worker's traceback, and
-        after the first one no further result is awaited.
+        A task's exception is re-raised here with its original type, a user error
+        (:class:`~pipeline.runner.tasks.TaskUserError`) without the worker's traceback (logged
+        at debug level); the tasks still pending are cancelled.
         """
         from distributed import as_completed
 
