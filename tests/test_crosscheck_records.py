@@ -11,6 +11,7 @@ import pandas as pd
 import pyogrio
 import pytest
 import shapely
+import yaml
 from pydantic import ValidationError
 from pyproj import Transformer
 
@@ -242,6 +243,35 @@ def test_osm_pbf_reads_like_osm_xml(tmp_path: Path) -> None:
     assert from_pbf.summary.driver == "OSM"
     assert from_pbf.summary.height_unparseable == 1
     assert from_pbf.summary.not_building_dropped == 1
+
+
+@pytest.mark.parametrize(
+    ("content", "expected"),
+    [
+        ("not,a,vector\n", "cannot open as a vector source"),
+        ("id,height\n1,12 m\n", "no geometry column"),
+    ],
+)
+def test_run_rejects_unusable_records_before_the_first_stage(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], content: str, expected: str
+) -> None:
+    """A records file OGR cannot open, or one without geometries, stops the run at its start
+    (exit code 2, one line naming the file), not after ingest, segment and heights ran."""
+    from survey_factory import make_survey
+
+    from pipeline.cli import main
+
+    records = tmp_path / ("records.geojson" if "vector" in content else "records.csv")
+    records.write_text(content)
+    wf = make_survey(tmp_path / "s", width=40, height=40)
+    doc = yaml.safe_load(wf.read_text())
+    doc["inputs"]["records"] = str(records)
+    wf.write_text(yaml.safe_dump(doc, sort_keys=False))
+    out = tmp_path / "o"
+    assert main(["run", str(wf), "--out", str(out), "--workers", "1"]) == 2
+    err = capfd.readouterr().err
+    assert str(records) in err and expected in err and "Traceback" not in err
+    assert not (out / "rasters").exists()  # nothing was ingested
 
 
 def test_mapping_forbids_unknown_keys() -> None:

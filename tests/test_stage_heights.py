@@ -193,3 +193,21 @@ def test_roof_source_points_needs_a_point_cloud() -> None:
     assert use_roof_points(HeightsParams(roof_source="dsm"), None) is False
     with pytest.raises(UserInputError, match="roof_source"):
         use_roof_points(HeightsParams(roof_source="points"), None)
+
+
+def test_a_survey_without_buildings_runs_to_the_twin(tmp_path: Path) -> None:
+    """Open ground (no building in 20 m x 20 m): every stage succeeds with empty layers that
+    keep their columns (the heights join once failed on the empty table's missing id)."""
+    from survey_factory import make_survey
+
+    from pipeline.heights import COLUMNS
+
+    wf = make_survey(tmp_path / "s", width=40, height=40)
+    res = run_workflow(wf, RunOptions(out=tmp_path / "o", workers=1))
+    m = res.manifest
+    assert m.status == "succeeded"
+    out = read_layer(res.out_dir / m.artifacts["buildings"], "buildings")
+    assert len(out) == 0 and set(COLUMNS) <= set(out.columns)
+    heights = next(s for s in m.stages if s.name == "heights")
+    assert heights.summary["buildings"] == heights.summary["measured"] == 0
+    assert (res.out_dir / "twin" / "tileset.json").exists()

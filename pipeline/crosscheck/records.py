@@ -233,6 +233,35 @@ def _unique_ids(ids: pd.Series) -> tuple[pd.Series, int]:
     return out, int(dup.sum())
 
 
+def inspect_records(path: str | Path, mapping: RecordsMapping) -> tuple[str, dict[str, Any]]:
+    """The layer :func:`read_records` reads and its ``pyogrio.read_info``, without reading
+    features: checks that the source opens, the layer exists and holds geometries (the run
+    checks this at its start, before the stages that come before the cross-check).
+
+    Raises
+    ------
+    InputIOError
+        The source does not exist or cannot be opened.
+    RecordsFormatError
+        No geometry column, or no usable layer.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputIOError("records file does not exist", path=path)
+    layer = _pick_layer(path, mapping, _driver_of(path))
+    try:
+        info = pyogrio.read_info(path, layer=layer)
+    except Exception as exc:
+        raise InputIOError(f"cannot read layer {layer!r}: {exc}", path=path) from exc
+    if info.get("geometry_type") is None:
+        raise RecordsFormatError(
+            "the layer has no geometry column (expected building footprints)",
+            path=path,
+            field="geometry",
+        )
+    return layer, info
+
+
 def read_records(path: str | Path, *, mapping: RecordsMapping, working_crs: str) -> RecordSet:
     """Read building records and reproject them to the working CRS.
 
@@ -260,21 +289,9 @@ def read_records(path: str | Path, *, mapping: RecordsMapping, working_crs: str)
         The source has no CRS (and the mapping gives none), or the working CRS is not metric.
     """
     path = Path(path)
-    if not path.exists():
-        raise InputIOError("records file does not exist", path=path)
+    layer, info = inspect_records(path, mapping)
     target = _working_crs(working_crs)
     driver = _driver_of(path)
-    layer = _pick_layer(path, mapping, driver)
-    try:
-        info = pyogrio.read_info(path, layer=layer)
-    except Exception as exc:
-        raise InputIOError(f"cannot read layer {layer!r}: {exc}", path=path) from exc
-    if info.get("geometry_type") is None:
-        raise RecordsFormatError(
-            "the layer has no geometry column (expected building footprints)",
-            path=path,
-            field="geometry",
-        )
     try:
         raw = pyogrio.read_dataframe(path, layer=layer, fid_as_index=True)
     except Exception as exc:

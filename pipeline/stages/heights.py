@@ -28,7 +28,13 @@ from pipeline.config import Workflow
 from pipeline.constants import WORK_DIR
 from pipeline.errors import UserInputError
 from pipeline.grid import WorkingGrid, make_tiles
-from pipeline.heights import HeightsParams, check_unmeasurable, measure_buildings, summarise
+from pipeline.heights import (
+    COLUMNS,
+    HeightsParams,
+    check_unmeasurable,
+    measure_buildings,
+    summarise,
+)
 from pipeline.heights.points import roof_point_stats
 from pipeline.heights.zonal import ZonalStats
 from pipeline.io.atomic import write_bytes_atomic
@@ -151,18 +157,21 @@ def heights_join(
     """Task: join the per-tile tables to the buildings layer; check what could be measured."""
     frame = read_layer(buildings, BUILDINGS_LAYER)
     rows = [row for t in tables for row in json.loads(Path(t).read_text())]
-    table = pd.DataFrame(rows)
-    if len(frame) != len(table) or set(frame["id"]) != set(table.get("id", [])):
+    # the columns named: a survey without buildings has no rows to name them
+    table = pd.DataFrame(rows, columns=list(COLUMNS))
+    if len(frame) != len(table) or set(frame["id"]) != set(table["id"]):
         raise RuntimeError(
             f"tiles measured {len(table)} buildings of {len(frame)}: the tile assignment lost "
             "or duplicated some"
         )
     check_unmeasurable(table, HeightsParams.model_validate(dict(params)), source=buildings)
+    if frame.empty:  # an empty layer reads its ids back as float: text, as everywhere else
+        frame["id"] = frame["id"].astype(str)
     keep = [c for c in frame.columns if c == "id" or c not in table.columns]
     merged = frame[keep].merge(table, on="id", how="left", validate="one_to_one")
     merged = merged.sort_values("id").reset_index(drop=True)
     write_gpkg({BUILDINGS_LAYER: merged.set_geometry("geometry")}, out_path)
-    return {"summary": summarise(pd.DataFrame(rows))}
+    return {"summary": summarise(table)}
 
 
 class HeightsStage:

@@ -17,6 +17,7 @@ from pyproj.database import query_utm_crs_info
 from rasterio.warp import calculate_default_transform, transform_bounds
 
 from pipeline.config import Workflow
+from pipeline.crosscheck.records import inspect_records
 from pipeline.errors import InputDataError, InputIOError, UserInputError
 from pipeline.grid import WorkingGrid
 from pipeline.io.raster import RasterInfo, inspect_raster
@@ -262,6 +263,9 @@ def prepare_survey(
             raise InputIOError(
                 "records file not found", path=inputs.records, field="inputs.records"
             )
+        # opens, has the layer, holds geometries: checked now, not after the stages before
+        # the cross-check have run
+        inspect_records(inputs.records, inputs.records_mapping)
         others["records"] = inputs.records
     if inputs.registrations is not None:
         if not inputs.registrations.is_file():
