@@ -44,6 +44,10 @@ def test_heights_stage_measures_every_building_once(sample, tmp_path: Path) -> N
     assert err.notna().all()
     # Same target as issue 5 on unseen seeds (median 0.2 m, p90 0.6 m), here with true outlines.
     assert err.median() <= 0.2 and np.percentile(err, 90) <= 0.6
+    segment = next(s for s in m.stages if s.name == "segment")
+    # the model the survey's layers chose, named even though no tile found a building
+    assert segment.summary["buildings"] == 0
+    assert segment.summary["model"].startswith("building-rgbn-unet8/")
     heights = next(s for s in m.stages if s.name == "heights")
     assert heights.summary["buildings"] == len(truth)
 

@@ -220,8 +220,7 @@ def segment_merge(
     merged = merged.set_crs(crs_wkt, allow_override=True)[COLUMNS]
     merged = merged.sort_values("id").reset_index(drop=True)
     write_gpkg({"buildings": merged}, out_path)
-    sources = sorted(set(merged["source"])) if len(merged) else []
-    return {"summary": {"buildings": len(merged), "models": ", ".join(sources)}}
+    return {"summary": {"buildings": len(merged)}}
 
 
 # rint(sum / count) for every sum of up to four uint8 values and count 1-4, in float64 as
@@ -332,7 +331,7 @@ class SegmentStage:
 
         # a model, card or channel mismatch is the same in every tile: found once, here, before
         # any tile task runs
-        check_model(survey_layers(rasters), stage.model, params=stage.library_params())
+        card = check_model(survey_layers(rasters), stage.model, params=stage.library_params())
         overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
         tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m, stage.min_tile_m)
         tiles = make_tiles(grid, tile_size_m=tile_size, overlap_m=overlap)
@@ -424,6 +423,7 @@ class SegmentStage:
             if on and layer in rasters
         ]
         summary = dict(results[0].payload.get("summary", {}))
+        summary["model"] = card.source  # every tile's: the survey's layers choose it
         summary["layer_gates"] = ", ".join(layer_gates) or "none"
         return StageOutput(
             artifacts={"buildings": OUTPUT, "building_probability": PROBABILITY}, summary=summary
