@@ -44,10 +44,6 @@ def test_heights_stage_measures_every_building_once(sample, tmp_path: Path) -> N
     assert err.notna().all()
     # Same target as issue 5 on unseen seeds (median 0.2 m, p90 0.6 m), here with true outlines.
     assert err.median() <= 0.2 and np.percentile(err, 90) <= 0.6
-    segment = next(s for s in m.stages if s.name == "segment")
-    # the model the survey's layers chose, named even though no tile found a building
-    assert segment.summary["buildings"] == 0
-    assert segment.summary["model"].startswith("building-rgbn-unet8/")
     heights = next(s for s in m.stages if s.name == "heights")
     assert heights.summary["buildings"] == len(truth)
 
@@ -212,6 +208,10 @@ def test_a_survey_without_buildings_runs_to_the_twin(tmp_path: Path) -> None:
     assert m.status == "succeeded"
     out = read_layer(res.out_dir / m.artifacts["buildings"], "buildings")
     assert len(out) == 0 and set(COLUMNS) <= set(out.columns)
+    segment = next(s for s in m.stages if s.name == "segment")
+    # the model the survey's layers chose, named even though no tile found a building
+    assert segment.summary["buildings"] == 0
+    assert segment.summary["model"].startswith("building-rgbn-unet8/")
     heights = next(s for s in m.stages if s.name == "heights")
     assert heights.summary["buildings"] == heights.summary["measured"] == 0
     assert (res.out_dir / "twin" / "tileset.json").exists()
