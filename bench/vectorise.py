@@ -39,10 +39,11 @@ from affine import Affine
 from scipy import ndimage
 
 from pipeline.sample import generate_sample
-from pipeline.segmentation import vectorise
+from pipeline.segmentation import SegmentParams, vectorise
 from pipeline.segmentation.vectorise import outlines, rectangle_orientation
 
 GSD_M = 0.1
+STAGE = SegmentParams()  # the stage's outline settings (0.2 m, 0.5 m, 15 deg by default)
 
 
 def notched_labels(
@@ -88,10 +89,10 @@ def run_variant(name: str, labels: np.ndarray, t: Affine, truth: np.ndarray, rep
             polys, keys = outlines(
                 labels,
                 t,
-                simplify_m=0.2,
+                simplify_m=STAGE.simplify_m,
                 regularise_outline=regularise_outline,
-                tolerance_m=0.5,
-                right_angle_tolerance_deg=15.0,
+                tolerance_m=STAGE.regularise_tolerance_m,
+                right_angle_tolerance_deg=STAGE.right_angle_tolerance_deg,
             )
             times.append(time.process_time() - start)
     ref = truth[keys - 1]

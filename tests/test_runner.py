@@ -193,13 +193,10 @@ def test_every_user_error_pickles_with_its_type_message_path_and_field() -> None
     classes = subclasses(UserInputError)
     assert len(classes) >= 15
     for cls in classes:
-        if cls is MissingChannelError:
+        if cls is MissingChannelError:  # the one with its own constructor
             exc = cls("red", ["ndsm"], model="m/1", card="/m.card.yaml")
         else:
-            try:
-                exc = cls("what is wrong", path="/in/file.tif", field="band 2")
-            except TypeError:  # another constructor: built as its module does
-                continue
+            exc = cls("what is wrong", path="/in/file.tif", field="band 2")
         back = pickle.loads(pickle.dumps(exc))
         assert type(back) is cls, cls
         assert (str(back), back.path, back.field, back.args) == (

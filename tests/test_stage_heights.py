@@ -6,6 +6,7 @@ from pathlib import Path
 
 import geopandas as gpd
 import numpy as np
+import pyogrio
 import pytest
 import shapely
 from stage_doubles import TruthFootprints
@@ -208,6 +209,10 @@ def test_a_survey_without_buildings_runs_to_the_twin(tmp_path: Path) -> None:
     assert m.status == "succeeded"
     out = read_layer(res.out_dir / m.artifacts["buildings"], "buildings")
     assert len(out) == 0 and set(COLUMNS) <= set(out.columns)
+    # the empty layer keeps a full one's field types: text ids and sources
+    info = pyogrio.read_info(res.out_dir / m.artifacts["buildings"], layer="buildings")
+    types = dict(zip(info["fields"], info["dtypes"], strict=True))
+    assert types["id"] == types["source"] == "object"
     segment = next(s for s in m.stages if s.name == "segment")
     # the model the survey's layers chose, named even though no tile found a building
     assert segment.summary["buildings"] == 0

@@ -23,6 +23,7 @@ import cv2
 import geopandas as gpd
 import numpy as np
 import onnxruntime as ort
+import pandas as pd
 import shapely
 from affine import Affine
 
@@ -52,6 +53,18 @@ from pipeline.segmentation.session import load_model, open_model
 from pipeline.segmentation.vectorise import outlines
 
 COLUMNS = ["id", "area_m2", "confidence", "source", "geometry"]
+
+
+def empty_footprints(crs: str | None) -> gpd.GeoDataFrame:
+    """A footprint frame without rows whose columns keep their types (text ids and sources),
+    so that an empty ``buildings`` layer has the schema of a full one."""
+    columns = {
+        "id": pd.Series([], dtype=object),
+        "area_m2": pd.Series([], dtype="float64"),
+        "confidence": pd.Series([], dtype="float64"),
+        "source": pd.Series([], dtype=object),
+    }
+    return gpd.GeoDataFrame(columns, geometry=gpd.GeoSeries([], crs=crs), crs=crs)
 
 
 def _derived_sources(name: str) -> tuple[str, ...]:
@@ -385,7 +398,7 @@ def footprints_from_mask(
         right_angle_tolerance_deg=params.right_angle_tolerance_deg,
     )
     if not polys:
-        return gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs)
+        return empty_footprints(crs)
     geoms = np.array(polys, dtype=object)
     keep = ~shapely.is_empty(geoms) & (shapely.area(geoms) >= params.min_area_m2)
     owned = np.ones(len(geoms), bool)

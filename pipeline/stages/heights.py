@@ -165,8 +165,6 @@ def heights_join(
             "or duplicated some"
         )
     check_unmeasurable(table, HeightsParams.model_validate(dict(params)), source=buildings)
-    if frame.empty:  # an empty layer reads its ids back as float: text, as everywhere else
-        frame["id"] = frame["id"].astype(str)
     keep = [c for c in frame.columns if c == "id" or c not in table.columns]
     merged = frame[keep].merge(table, on="id", how="left", validate="one_to_one")
     merged = merged.sort_values("id").reset_index(drop=True)

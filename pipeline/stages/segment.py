@@ -21,6 +21,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
 import geopandas as gpd
 import numpy as np
 import rasterio
@@ -37,10 +38,14 @@ from pipeline.io.overviews import level_sizes
 from pipeline.io.vector import write_gpkg
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
+from pipeline.segmentation import check_model, footprints_from_mask, segment_window, select_model
+from pipeline.segmentation import segment as _segment
+from pipeline.segmentation.seams import resolve_seams
+from pipeline.segmentation.segment import COLUMNS, empty_footprints
+from pipeline.segmentation.session import default_threads
 
 OUTPUT = "stages/segment/buildings.gpkg"
 PROBABILITY = "rasters/building_probability.tif"
-COLUMNS = ["id", "area_m2", "confidence", "source", "geometry"]
 #: The probability COG stores round(p * 254) as uint8 (255 = nodata); GDAL's band scale turns
 #: it back into 0-1 (``value * scale + offset``), a 1/508 = 0.002 quantisation step.
 PROBABILITY_LEVELS = 254
@@ -104,12 +109,6 @@ def segment_tile(
     level's 2x2 blocks), so the serial COG task only assembles. ``profile`` (bench/segment.py)
     accumulates seconds per step, on :data:`pipeline.segmentation.segment.PROFILE_CLOCK`.
     """
-    import cv2
-
-    from pipeline.segmentation import footprints_from_mask, segment_window, select_model
-    from pipeline.segmentation import segment as _segment
-    from pipeline.segmentation.session import default_threads
-
     clock = _segment.PROFILE_CLOCK
     t = [clock()]
 
@@ -208,15 +207,13 @@ def segment_merge(
     """Task: one footprint layer from the tiles' GeoJSON files, stitched along the tile cores
     (``cores``/``windows``: each tile's core and padded bounds, working CRS); touching
     footprints share their walls (gaps up to ``wall_gap_m`` metres closed)."""
-    from pipeline.segmentation.seams import resolve_seams
-
     frames = [gpd.read_file(t).set_crs(crs_wkt, allow_override=True) for t in tiles]
     if any(len(f) for f in frames):
         merged = resolve_seams(
             frames, cores, windows, min_area_m2=min_area_m2, wall_gap_m=wall_gap_m
         )
     else:
-        merged = gpd.GeoDataFrame({c: [] for c in COLUMNS[:-1]}, geometry=[], crs=crs_wkt)
+        merged = empty_footprints(crs_wkt)
     merged = merged.set_crs(crs_wkt, allow_override=True)[COLUMNS]
     merged = merged.sort_values("id").reset_index(drop=True)
     write_gpkg({"buildings": merged}, out_path)
@@ -327,8 +324,6 @@ class SegmentStage:
             for r in ("ortho", "nir", "ndsm", "dsm", "multi_return", "plane_residual")
             if r in ctx.artifacts
         }
-        from pipeline.segmentation import check_model
-
         # a model, card or channel mismatch is the same in every tile: found once, here, before
         # any tile task runs
         card = check_model(survey_layers(rasters), stage.model, params=stage.library_params())
