@@ -309,6 +309,31 @@ def test_run_rejects_records_without_crs_before_the_first_stage(
     _assert_run_stops_at_start(tmp_path, capfd, records, "source_crs: the records declare no CRS")
 
 
+def test_records_are_checked_only_when_the_crosscheck_runs(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    """Records that the selected stages do not read do not stop them (``--stages ingest``
+    with a records file lacking geometries runs); a missing records file stops a run that
+    includes the cross-check at its start."""
+    from survey_factory import make_survey
+
+    from pipeline.cli import main
+
+    records = tmp_path / "records.csv"
+    records.write_text("id,height\n1,12 m\n")
+    wf = make_survey(tmp_path / "s1", width=40, height=40)
+    doc = yaml.safe_load(wf.read_text())
+    doc["inputs"]["records"] = str(records)
+    wf.write_text(yaml.safe_dump(doc, sort_keys=False))
+    out = tmp_path / "o1"
+    assert main(["run", str(wf), "--out", str(out), "--workers", "1", "--stages", "ingest"]) == 0
+    assert (out / "rasters" / "ndsm.tif").is_file()
+    err = _assert_run_stops_at_start(
+        tmp_path, capfd, tmp_path / "gone.geojson", "records file does not exist"
+    )
+    assert "inputs.records" in err
+
+
 def test_run_rejects_records_far_from_the_survey_before_the_first_stage(
     tmp_path: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:

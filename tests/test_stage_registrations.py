@@ -90,16 +90,19 @@ def test_bad_registrations_file_is_a_user_error(tmp_path):
     [
         ('{"objects": [{"id": 1}]}', "registrations.json: objects.0.id: "),
         ('{"objects": [], "geoid_grid": "nope.gtx"}', "nope.gtx: geoid grid not found"),
+        (None, "inputs.registrations: registrations file not found"),
     ],
 )
 def test_bad_registrations_stop_the_run_before_any_stage(tmp_path, capfd, doc, expected):
-    """Read at survey inspection: a scheduled run does not ingest, segment and export first."""
+    """Read by the stage's check before the first stage: a scheduled run does not ingest,
+    segment and export first. A run of stages that do not read it is not stopped."""
     from survey_factory import make_survey
 
     from pipeline.cli import main
 
     reg = tmp_path / "registrations.json"
-    reg.write_text(doc)
+    if doc is not None:
+        reg.write_text(doc)
     wf = make_survey(tmp_path / "s", width=40, height=40)
     spec = yaml.safe_load(wf.read_text())
     spec["inputs"]["registrations"] = str(reg)
@@ -108,6 +111,9 @@ def test_bad_registrations_stop_the_run_before_any_stage(tmp_path, capfd, doc, e
     err = capfd.readouterr().err
     assert expected in err and "Traceback" not in err
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["manifest.json"]
+    ingest = ["run", str(wf), "--out", str(tmp_path / "o2"), "--stages", "ingest"]
+    assert main(ingest) == 0
+    assert (tmp_path / "o2" / "rasters" / "dtm.tif").is_file()
 
 
 def test_registrations_on_a_twin_of_open_ground(tmp_path):

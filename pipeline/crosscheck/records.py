@@ -254,7 +254,7 @@ def inspect_records(
     """
     path = Path(path)
     if not path.exists():
-        raise InputIOError("records file does not exist", path=path)
+        raise InputIOError("records file does not exist", path=path, field="inputs.records")
     layer = _pick_layer(path, mapping, _driver_of(path))
     try:
         info = pyogrio.read_info(path, layer=layer, force_total_bounds=total_bounds)

@@ -22,6 +22,7 @@ from pipeline.crosscheck import (
     crosscheck,
     read_records,
 )
+from pipeline.crosscheck.records import inspect_records
 from pipeline.crosscheck.report import write_report
 from pipeline.io.vector import decode_nested, read_layer, write_gpkg
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
@@ -87,13 +88,18 @@ class CrosscheckStage:
         }
 
     def check(self, ctx: StageContext) -> None:
-        """Before any stage: records whose layer extent misses the survey's bounds (a wrong
-        file or CRS), unless ``stages.crosscheck.fail_if_no_overlap`` is false."""
+        """Before any stage: the records open, hold geometries, have the mapped fields and a
+        CRS, and (unless ``stages.crosscheck.fail_if_no_overlap`` is false) their layer extent
+        meets the survey's bounds (a wrong file or CRS otherwise)."""
         records = ctx.workflow.inputs.records
-        if records is None or not ctx.workflow.stages.crosscheck.fail_if_no_overlap:
+        if records is None:
             return
-        grid = ctx.survey.grid
-        check_records_overlap(records, ctx.workflow.inputs.records_mapping, grid.bounds, grid.crs)
+        mapping = ctx.workflow.inputs.records_mapping
+        if ctx.workflow.stages.crosscheck.fail_if_no_overlap:
+            grid = ctx.survey.grid
+            check_records_overlap(records, mapping, grid.bounds, grid.crs)
+        else:
+            inspect_records(records, mapping)
 
     def plan(self, ctx: StageContext) -> StagePlan:
         records = ctx.workflow.inputs.records

@@ -16,6 +16,7 @@ from typing import Any
 from pipeline.ar.frames import GeoidGrid
 from pipeline.ar.models import Registrations, load_json_model
 from pipeline.config import Workflow
+from pipeline.errors import InputIOError
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 
@@ -32,7 +33,7 @@ def _geoid(reg: Registrations, registrations: Path) -> Path | None:
 def read_registrations(path: Path) -> tuple[Registrations, Path | None]:
     """The registrations and their geoid grid (a relative path is beside the file).
 
-    Survey inspection calls this too, so a bad file stops the run before any stage.
+    The stage's ``check`` calls this too, so a bad file stops the run before any stage.
 
     Raises
     ------
@@ -77,6 +78,18 @@ class ValidateRegistrationsStage:
     def params(self, workflow: Workflow) -> dict[str, Any]:
         reg = workflow.inputs.registrations
         return {"registrations": str(reg) if reg is not None else None}
+
+    def check(self, ctx: StageContext) -> None:
+        """Before any stage: the registrations file parses and its geoid grid is usable, so
+        a bad file is not found only after the export it is validated against."""
+        registrations = ctx.workflow.inputs.registrations
+        if registrations is None:
+            return
+        if not registrations.is_file():
+            raise InputIOError(
+                "registrations file not found", path=registrations, field="inputs.registrations"
+            )
+        read_registrations(registrations)
 
     def plan(self, ctx: StageContext) -> StagePlan:
         registrations = ctx.workflow.inputs.registrations

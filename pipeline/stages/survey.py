@@ -1,9 +1,11 @@
 """What a survey is, checked before any work: its inputs and the working grid.
 
-:func:`prepare_survey` opens and checks every input (GeoTIFFs, LAS/LAZ files, records) and fixes
+:func:`prepare_survey` opens and checks the survey's inputs (GeoTIFFs, LAS/LAZ files) and fixes
 the working grid: CRS (the workflow's, else the inputs' projected CRS, else the UTM zone of the
 centre), resolution (the workflow's, else the orthophoto's, else the DSM GeoTIFF's, else the
-point-cloud resolution) and extent (intersection or union of the inputs' footprints).
+point-cloud resolution) and extent (intersection or union of the inputs' footprints). The
+records and registrations are checked by the stages that read them, before the first stage runs
+(``check`` of :class:`~pipeline.runner.stage.CheckedStage`).
 """
 
 from __future__ import annotations
@@ -17,13 +19,11 @@ from pyproj.database import query_utm_crs_info
 from rasterio.warp import calculate_default_transform, transform_bounds
 
 from pipeline.config import Workflow
-from pipeline.crosscheck.records import inspect_records
-from pipeline.errors import InputDataError, InputIOError, UserInputError
+from pipeline.errors import InputDataError, UserInputError
 from pipeline.grid import WorkingGrid
 from pipeline.io.raster import RasterInfo, check_dsm_above_dtm, inspect_raster
 from pipeline.manifest import GridRecord, Manifest, RasterInputInfo
 from pipeline.pointcloud import PointCloudParams, PointCloudSurvey
-from pipeline.stages.registrations import read_registrations
 from pipeline.types import BBox
 
 
@@ -243,26 +243,13 @@ def prepare_survey(workflow: Workflow) -> Survey:
             path=inputs.nir,
             field="inputs.nir",
         )
-    others = {}
-    if inputs.records is not None:
-        if not inputs.records.exists():
-            raise InputIOError(
-                "records file not found", path=inputs.records, field="inputs.records"
-            )
-        # opens, has the layer, holds geometries: checked now, not after the stages before
-        # the cross-check have run
-        inspect_records(inputs.records, inputs.records_mapping)
-        others["records"] = inputs.records
-    if inputs.registrations is not None:
-        if not inputs.registrations.is_file():
-            raise InputIOError(
-                "registrations file not found",
-                path=inputs.registrations,
-                field="inputs.registrations",
-            )
-        # parsed now, not after the export it is validated against
-        read_registrations(inputs.registrations)
-        others["registrations"] = inputs.registrations
+    # the records and registrations are checked by the stages that read them
+    # (CrosscheckStage.check, ValidateRegistrationsStage.check), only when those will run
+    others = {
+        role: path
+        for role, path in (("records", inputs.records), ("registrations", inputs.registrations))
+        if path is not None and path.is_file()
+    }
     crs = _working_crs(workflow, infos, pc)
     if not crs.is_projected:
         raise UserInputError("working CRS is not projected", field="crs")
