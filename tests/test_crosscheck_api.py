@@ -126,6 +126,33 @@ def test_multi_level_roof_agrees_with_either_level_around_its_height() -> None:
     assert b.loc["b1", "height_delta"] == pytest.approx(15.6 - 22.0)  # the closer level
 
 
+def test_a_merged_multi_level_roof_agrees_with_either_level_around_its_height() -> None:
+    """A register that splits a tower building in two (seed 901 of the cross-check bench: two
+    levels at 18.5 and 30.5 m, p70 21.9 m on the wall between them) gives both records the
+    upper level's height: the merged detection and both records agree with the survey, as a
+    1:1 pair of that roof would; a record of neither level is still a mismatch."""
+    parts = [{"height": 18.5, "level": 0}, {"height": 30.5, "level": 1}]
+    dets = gpd.GeoDataFrame(
+        {"id": ["b0"], "height": [21.9], "roof_parts": [json.dumps(parts)]},
+        geometry=[shapely.box(X0, Y0, X0 + 12, Y0 + 8)],
+        crs=CRS,
+    )
+    halves = [shapely.box(X0, Y0, X0 + 6, Y0 + 8), shapely.box(X0 + 6, Y0, X0 + 12, Y0 + 8)]
+    for heights, mismatch in (([30.4, 30.4], [False, False]), ([30.4, 26.0], [False, True])):
+        recs = gpd.GeoDataFrame(
+            {"record_id": ["r0", "r1"], "record_height": heights}, geometry=halves, crs=CRS
+        )
+        res = crosscheck(dets, recs)
+        assert res.buildings["match"].tolist() == ["merged"]
+        r = res.records.set_index("record_id")
+        assert r["status"].tolist() == ["merged", "merged"]
+        assert r["height_mismatch"].tolist() == mismatch, heights
+        assert r.loc["r0", "measured_height"] == pytest.approx(30.5)
+    # the detection against its records' mean (28.2 m): the upper level is the closer reading
+    assert not bool(res.buildings["height_mismatch"].iloc[0])
+    assert res.buildings["height_delta"].iloc[0] == pytest.approx(30.5 - 28.2)
+
+
 def test_no_drift_applied_offsets_everything() -> None:
     dets, recs = _frames(shift=(1.5, 0.0))
     res = crosscheck(dets, recs, params=CrosscheckParams(apply_drift=False))

@@ -229,11 +229,22 @@ def test_extended_detection_holds_an_unrecorded_building(tmp_path: Path) -> None
     assert crosscheck(dets, both).buildings["match"].tolist() == ["merged"]
     half = gpd.GeoDataFrame(
         {"record_id": ["h", "a"], "record_height": [6.2, 12.0]},
-        # the annex in a record reaching beyond the detection (45 % inside: not merged)
+        # the annex in a record reaching beyond the detection (45 % inside)
         geometry=[house, box(14, -12, 9, 22)],
         crs=CRS,
     )
-    assert crosscheck(dets, half).buildings["match"].tolist() == ["matched"]
+    # no other detection in that record: merged (the segmentation found part of it), not
+    # a matched house beside a demolished record
+    got = crosscheck(dets, half)
+    assert got.buildings["match"].tolist() == ["merged"]
+    assert got.records["status"].tolist() == ["merged", "merged"]
+    # the rest of that record detected on its own: not merged (45 % < contain_ratio)
+    rest = gpd.GeoDataFrame(
+        {"id": ["d", "d2"], "height": [12.0, 12.0]},
+        geometry=[box(0, 0, 23, 10), box(14, -12, 9, 12)],
+        crs=CRS,
+    )
+    assert crosscheck(rest, half).buildings["match"].tolist() == ["matched", "matched"]
     off = crosscheck(dets, recs, params=CrosscheckParams(extended_ratio=None))
     assert off.buildings["match"].tolist() == ["matched"]  # IoU 0.61
     # scored against a truth where the annex is an unrecorded building

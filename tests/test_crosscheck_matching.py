@@ -174,6 +174,36 @@ def test_fragments_do_not_split_a_record() -> None:
     assert cls.det_class.tolist() == ["split", "split"]
 
 
+def test_a_record_partly_inside_a_detection_of_another_record_is_merged_not_missing() -> None:
+    """One building the register splits in two (records A, B), of which the segmentation
+    found A and 40 % of B: B is no demolition candidate but part of the detection's group
+    (seed 902 of the cross-check bench, a courtyard building on a slope). B's own detection,
+    or less than ``min_overlap_ratio`` of it inside, leaves the classes as they were."""
+    params = CrosscheckParams()
+    recs = np.array([box(0, 0, 10, 10), box(10, 0, 10, 10)])
+    found = box(0, 0, 14, 10)  # A whole, 40 % of B
+    dets = np.array([found])
+    cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
+    assert cls.det_class.tolist() == ["merged"]
+    assert cls.rec_class.tolist() == ["merged", "merged"]
+    assert cls.rec_partner.tolist() == [0, 0]
+    assert cls.det_iou[0] == pytest.approx(140 / 200)
+    # B has a detection of its own: A's detection reaching into it merges nothing
+    dets = np.array([found, box(14, 0, 6, 10)])
+    cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
+    assert cls.det_class.tolist() == ["matched", "matched"]
+    assert cls.rec_class.tolist() == ["matched", "matched"]
+    # 25 % of B inside (below min_overlap_ratio 0.3): B is missing, A matched
+    dets = np.array([box(0, 0, 12.5, 10)])
+    cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
+    assert cls.det_class.tolist() == ["matched"]
+    assert cls.rec_class.tolist() == ["matched", "missing"]
+    # no record mostly inside: a detection across two records' edges merges nothing
+    dets = np.array([box(6, 0, 8, 10)])
+    cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
+    assert cls.det_class.tolist() != ["merged"]
+
+
 def test_drift_recovered_with_ci() -> None:
     dets, recs, truth_d, _ = _scene(shift=(1.2, -0.7))
     rng = np.random.default_rng(0)

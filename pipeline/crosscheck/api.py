@@ -223,19 +223,18 @@ def crosscheck(
     # a part of a building (an annex, a rooftop structure) need not reach its record height,
     # an extended detection's height includes what its record lacks
     det_tol[np.isin(cls.det_class, ("part", "extended"))] = np.inf
-    # one-to-one: a multi-level roof whose LoD1.2 height lies between two levels supports
-    # either level (level_range); the reading closest to the record is compared
-    det_measured = np.where(
-        merged, det_height, closest_supported(det_height, det_low, det_high, det_rec_h)
-    )
+    # a multi-level roof whose LoD1.2 height lies between two levels supports either level
+    # (level_range), whichever records it covers; the reading closest to the record counts
+    det_measured = closest_supported(det_height, det_low, det_high, det_rec_h)
     det_delta, det_mismatch = compare_heights(det_measured, det_rec_h, det_tol)
 
     measured = _take(det_height, rp, np.nan)
-    one_to_one = (rp >= 0) & ~np.isin(cls.rec_class, ("split", "merged"))
-    if one_to_one.any():
-        pick = rp[one_to_one]
-        measured[one_to_one] = closest_supported(
-            det_height[pick], det_low[pick], det_high[pick], rec_height[one_to_one]
+    # 1:1 and merged records (their detection's reading; split records: the mean below)
+    one_det = (rp >= 0) & (cls.rec_class != "split")
+    if one_det.any():
+        pick = rp[one_det]
+        measured[one_det] = closest_supported(
+            det_height[pick], det_low[pick], det_high[pick], rec_height[one_det]
         )
     split = cls.rec_class == "split"
     if split.any():

@@ -2,8 +2,10 @@
 
 Classes (see docs/crosscheck.md):
 
-- ``merged``: a detection with >= 2 records each lying mostly (``contain_ratio``) inside it;
-  those records are ``merged`` too (several records covered by one detection).
+- ``merged``: a detection with >= 2 records each lying mostly (``contain_ratio``) inside it,
+  or one such record and others that lie partly (``min_overlap_ratio``) inside it and overlap
+  no other detection; those records are ``merged`` too (several records covered by one
+  detection).
 - ``split``: a record with >= 2 detections each lying mostly inside it and each covering at
   least ``fragment_ratio`` of it; those detections (and any smaller ones inside it) are
   ``split`` too (one record covered by several detections).
@@ -133,8 +135,15 @@ def classify(
 
     # merged: records mostly inside one detection, >= 2 of them
     rec_inside = sig.rec_ratio >= params.contain_ratio
-    merged_det = np.bincount(sig.det[rec_inside], minlength=n_det) >= 2
-    e_merged = rec_inside & merged_det[sig.det]
+    # ... and a record that no other detection overlaps, partly inside a detection that
+    # holds another record: the segmentation missed part of the building (or joined part of
+    # it to a neighbour); it is no demolition candidate
+    anchored = np.bincount(sig.det[rec_inside], minlength=n_det) >= 1
+    lone = np.bincount(sig.rec, minlength=n_rec) == 1
+    rec_partly = (sig.rec_ratio >= params.min_overlap_ratio) & lone[sig.rec] & anchored[sig.det]
+    member = rec_inside | rec_partly
+    merged_det = np.bincount(sig.det[member], minlength=n_det) >= 2
+    e_merged = member & merged_det[sig.det]
     det_class[merged_det] = "merged"
     rec_class[sig.rec[e_merged]] = "merged"
     taken_d = merged_det.copy()

@@ -74,7 +74,8 @@ class CrosscheckParams(BaseModel):
         description=(
             "Share of a part that must lie inside the whole for split/merged: a record is "
             "'split' when >= 2 detections each lie this much inside it; a detection is "
-            "'merged' when >= 2 records each lie this much inside it."
+            "'merged' when >= 2 records each lie this much inside it (or one does, and "
+            "others that no other detection overlaps lie min_overlap_ratio inside it)."
         ),
     )
     fragment_ratio: float = Field(
