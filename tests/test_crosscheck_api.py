@@ -153,6 +153,43 @@ def test_a_merged_multi_level_roof_agrees_with_either_level_around_its_height() 
     assert res.buildings["height_delta"].iloc[0] == pytest.approx(30.5 - 28.2)
 
 
+def test_a_split_record_reads_its_multi_level_detections_at_either_level() -> None:
+    """A register that merges two buildings in one record with their mean height (seed 1104
+    of the cross-check bench: truth 6.5 and 12.2 m, record 9.6 m), detected as two: the
+    multi-level one's p70 (9.54 m) lies on the wall between its levels (6.28 and 15.25 m),
+    so the record's area-weighted reading may take either level; the mean closest to the
+    record counts (9.40 m here, not 11.03 m); a record no combination supports is still a
+    mismatch."""
+    from pipeline.crosscheck.heights import closest_supported_mean
+
+    # one record of two detections: the readings give means 11.03, 9.40 or 13.885
+    group, h = np.array([0, 0]), np.array([9.54, 12.52])
+    lo, hi, w = np.array([6.28, 12.52]), np.array([15.25, 12.52]), np.array([1.0, 1.0])
+    got = [closest_supported_mean(group, h, lo, hi, w, np.array([t]), 1)[0]
+           for t in (9.6, 11.0, 14.0, np.nan)]  # fmt: skip
+    np.testing.assert_allclose(got, [9.40, 11.03, 13.885, 11.03])
+    # no member with a choice: the plain weighted mean
+    flat = closest_supported_mean(group, h, h, h, w, np.array([9.6]), 1)
+    np.testing.assert_allclose(flat, [11.03])
+
+    parts = [{"height": 6.28, "level": 0}, {"height": 15.25, "level": 1}]
+    dets = gpd.GeoDataFrame(
+        {"id": ["b0", "b1"], "height": [9.54, 12.52], "roof_parts": [json.dumps(parts), None]},
+        geometry=[shapely.box(X0, Y0, X0 + 8, Y0 + 8), shapely.box(X0 + 8, Y0, X0 + 16, Y0 + 8)],
+        crs=CRS,
+    )
+    for record, mismatch in ((9.4, False), (17.0, True)):
+        recs = gpd.GeoDataFrame(
+            {"record_id": ["r0"], "record_height": [record]},
+            geometry=[shapely.box(X0, Y0, X0 + 16, Y0 + 8)],
+            crs=CRS,
+        )
+        r = crosscheck(dets, recs).records
+        assert r["status"].tolist() == ["split"]
+        assert r["height_mismatch"].tolist() == [mismatch], record
+    assert r["measured_height"].iloc[0] == pytest.approx((15.25 + 12.52) / 2)
+
+
 def test_no_drift_applied_offsets_everything() -> None:
     dets, recs = _frames(shift=(1.5, 0.0))
     res = crosscheck(dets, recs, params=CrosscheckParams(apply_drift=False))

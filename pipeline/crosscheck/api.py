@@ -16,6 +16,7 @@ from pipeline.crosscheck.coverage import coverage_from_raster, covered_ratio
 from pipeline.crosscheck.drift import estimate_drift
 from pipeline.crosscheck.heights import (
     closest_supported,
+    closest_supported_mean,
     compare_heights,
     height_tolerance,
     level_range,
@@ -238,8 +239,13 @@ def crosscheck(
         )
     split = cls.rec_class == "split"
     if split.any():
-        # a split record is compared with its detections' area-weighted height
-        w_m = weighted_mean_by(cls.link_rec, det_height[cls.link_det], cls.link_inter_m2, n_rec)
+        # a split record is compared with its detections' area-weighted height, each
+        # multi-level detection read at either level around its LoD1.2 height if closer
+        ld = cls.link_det
+        w_m = closest_supported_mean(
+            cls.link_rec, det_height[ld], det_low[ld], det_high[ld], cls.link_inter_m2,
+            rec_height, n_rec,
+        )  # fmt: skip
         measured = np.where(split, w_m, measured)
     if part_h is not None:
         # the record of an extended detection is measured in its own part alone, like the

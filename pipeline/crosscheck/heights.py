@@ -144,3 +144,40 @@ def closest_supported(
     best = np.argmin(np.where(np.isfinite(dist), dist, np.inf), axis=0)
     picked = np.take_along_axis(readings, best[None], axis=0)[0]
     return np.where(np.isfinite(rh), picked, height)
+
+
+def closest_supported_mean(
+    group: np.ndarray,
+    height: np.ndarray,
+    low: np.ndarray,
+    high: np.ndarray,
+    weights: np.ndarray,
+    record_height: np.ndarray,
+    n_groups: int,
+    *,
+    max_varying: int = 8,
+) -> np.ndarray:
+    """Per group (a split record's detections), of the weighted means of heights its
+    members' roofs support, the one closest to the group's ``record_height``.
+
+    A member whose roof supports either level around its LoD1.2 height (``low`` < ``high``,
+    :func:`level_range`) reads as any of the three; the others as ``height``. Where the
+    record height is unknown, no member has a choice, or more than ``max_varying`` members
+    do (3 ** 8 combinations), the plain weighted mean of ``height``
+    (:func:`weighted_mean_by`). Metres above ground.
+    """
+    out = weighted_mean_by(group, height, weights, n_groups)
+    h, lo, hi = (np.asarray(a, float) for a in (height, low, high))
+    varies = np.isfinite(h) & np.isfinite(lo) & np.isfinite(hi) & (lo < hi)
+    for g in np.unique(group[varies]):
+        target = record_height[g]
+        members = (group == g) & np.isfinite(h)
+        if not np.isfinite(target) or varies[members].sum() > max_varying:
+            continue
+        rows = np.flatnonzero(members)
+        means = np.zeros(1)  # every combination of the members' readings, weighted
+        for k, wk in zip(rows, weights[rows] / weights[rows].sum(), strict=True):
+            readings = np.array([h[k], lo[k], hi[k]]) if varies[k] else h[k : k + 1]
+            means = (means[:, None] + wk * readings[None, :]).ravel()
+        out[g] = means[np.argmin(np.abs(means - target))]
+    return out
