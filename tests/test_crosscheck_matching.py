@@ -204,6 +204,24 @@ def test_a_record_partly_inside_a_detection_of_another_record_is_merged_not_miss
     assert cls.det_class.tolist() != ["merged"]
 
 
+def test_a_record_inside_a_piece_of_a_split_record_is_merged_not_missing() -> None:
+    """Record A (20 x 10 m) detected in two pieces, the second of which also covers all of
+    the small record B beside A (seed 1204 of the cross-check bench): A is split, and B,
+    lying wholly inside a detection, is covered with A, not a demolition candidate. Without
+    that detection B would be missing."""
+    params = CrosscheckParams()
+    recs = np.array([box(0, 0, 20, 10), box(20, 2, 6, 6)])
+    dets = np.array([box(0, 0, 11, 10), box(11, 0, 16, 10)])
+    cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
+    assert cls.rec_class.tolist() == ["split", "merged"]
+    assert cls.det_class.tolist() == ["split", "split"]
+    assert cls.rec_partner.tolist() == [0, 1]
+    assert cls.det_partner[1] == 0  # the larger intersection names the piece's record
+    dets = dets[:1]
+    cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
+    assert cls.rec_class.tolist()[1] == "missing"
+
+
 def test_drift_recovered_with_ci() -> None:
     dets, recs, truth_d, _ = _scene(shift=(1.2, -0.7))
     rng = np.random.default_rng(0)

@@ -21,6 +21,9 @@ Classes (see docs/crosscheck.md):
 - ``part``: a detection left over that lies mostly inside a record of a 1:1 pair or of a
   merged group (a piece of that building: an annex, a rooftop structure or a segmentation
   fragment, not a building the register lacks).
+- a record left over that lies mostly inside a detection of another record's group (e.g.
+  a piece of a split record) is ``merged`` with it: covered by one detection together
+  with another record.
 - ``new``: a detection left without a record; ``missing``: a record left without a
   detection and inside coverage; ``out_of_coverage``: such a record mostly outside coverage.
 
@@ -214,12 +217,24 @@ def classify(
     )
     det_class[sig.det[e_part]] = "part"
 
+    # a record left over that lies mostly inside a detection of another record's group (a
+    # piece of a split record, say) is covered by that detection with the other record:
+    # merged, not a demolition candidate
+    e_held = (
+        (rec_class[sig.rec] == "missing")
+        & (sig.rec_ratio >= params.contain_ratio)
+        & (det_class[sig.det] != "new")
+    )
+    rec_class[sig.rec[e_held]] = "merged"
+
     # records left alone: judged only when mostly inside coverage
     alone = rec_class == "missing"
     rec_class[alone & (covered < params.min_coverage_ratio)] = "out_of_coverage"
 
     # links that define the classes: group edges plus the 1:1 pairs
-    link = np.concatenate([np.flatnonzero(e_merged), np.flatnonzero(e_split)])
+    link = np.concatenate(
+        [np.flatnonzero(e_merged), np.flatnonzero(e_split), np.flatnonzero(e_held)]
+    )
     link_det = np.concatenate([sig.det[link], one.det])
     link_rec = np.concatenate([sig.rec[link], one.rec])
     link_inter = np.concatenate([sig.inter_m2[link], one.inter_m2])
