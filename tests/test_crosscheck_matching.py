@@ -198,10 +198,12 @@ def test_a_record_partly_inside_a_detection_of_another_record_is_merged_not_miss
     cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
     assert cls.det_class.tolist() == ["matched"]
     assert cls.rec_class.tolist() == ["matched", "missing"]
-    # no record mostly inside: a detection across two records' edges merges nothing
+    # no record mostly inside (40 % of each): a detection across two records' edges merges
+    # nothing; it pairs with one record, the other stays missing
     dets = np.array([box(6, 0, 8, 10)])
     cls = classify(dets, recs, overlaps(dets, recs), np.ones(2), params)
-    assert cls.det_class.tolist() != ["merged"]
+    assert "merged" not in cls.det_class.tolist() + cls.rec_class.tolist()
+    assert cls.rec_class.tolist()[1] == "missing"
 
 
 def test_a_record_inside_a_piece_of_a_split_record_is_merged_not_missing() -> None:
