@@ -454,6 +454,7 @@ def merge_same_material(
     shadow: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None,
     ridge: tuple[np.ndarray, float, float, float] | None = None,
     units: tuple[np.ndarray, float] | None = None,
+    rims: tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float, float] | None = None,
 ) -> np.ndarray:
     """Merge touching instances whose roofs have the same chromaticity.
 
@@ -489,6 +490,13 @@ def merge_same_material(
     ``units``: optional ``(ndsm, step_m)``: pixels more than ``step_m`` above their part's
     median nDSM stand on the roof (rooftop units, stair houses, often white) and are left out
     of its chromaticity.
+
+    ``rims``: optional ``(measure, rim_min, step_m)`` (needs ``pitched``): ``measure(keep)``
+    gives per label the parapet ring's height and the roof height (:func:`parapet_rims`, m),
+    for the labels flagged in the bool (n,) ``keep`` (only flat parts about to merge are
+    measured). Two flat parts at levels ``step_m`` or more apart, one of them ringed by a
+    parapet of ``rim_min`` or more, are two buildings of one material: a parapet marks the
+    edge of a whole roof, and the levels of one multi-level building have none.
     """
     if int(labels.max()) < 2:
         return labels
@@ -528,6 +536,14 @@ def merge_same_material(
                 cos_max=cos_max,
                 step_m=step_m,
             )
+        check = same & (pitched[a] == 0) & (pitched[b] == 0)
+        if rims is not None and check.any():
+            measure, rim_min, step_m = rims
+            keep = np.zeros(len(f), bool)
+            keep[a[check]] = keep[b[check]] = True
+            rim, roof = measure(keep)
+            ringed = (rim[a] >= rim_min) | (rim[b] >= rim_min)  # NaN: no ring, no parapet
+            same &= ~(check & (np.abs(roof[a] - roof[b]) >= step_m) & ringed)
     return merge_pairs(labels, pairs[same])
 
 
@@ -569,6 +585,96 @@ def part_interior(labels: np.ndarray) -> np.ndarray:
     lab_f = labels.astype(np.float32)
     k = np.ones((5, 5), np.uint8)
     return (cv2.dilate(lab_f, k) == cv2.erode(lab_f, k)) & (labels > 0)
+
+
+RIM_GROUND_MAX_M = 1.0  # background at least this high (nDSM, m) is not open ground
+RIM_CLEAR_M = 0.75  # ... when at least this far from every part (clear of wall blur)
+RIM_REACH_M = 1.25  # ring pixels this close to such background are left out
+
+
+def cell_max(ndsm: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """float32 ``shape``: the maximum of the finer grid's ``ndsm`` (m, NaN = 0) over each
+    pixel of the coarser grid ``shape`` (covering the same extent) and one fine pixel around."""
+    z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)
+    k = 2 * (int(np.ceil(z.shape[0] / shape[0])) // 2) + 3  # odd: the cell's width + 2
+    z = cv2.dilate(z, np.ones((k, k), np.uint8))
+    return cv2.resize(z, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+
+
+def parapet_rims(
+    labels: np.ndarray,
+    native_ndsm: np.ndarray,
+    interior: np.ndarray,
+    gsd_m: float,
+    tilt: np.ndarray | None = None,
+    *,
+    keep: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n,) per label: the median height (m) of its parapet ring above its roof, and the
+    roof's height (m); NaN for labels without ring or interior pixels, or not in ``keep``.
+
+    The ring is the second pixel in from the part's outline against the background (the
+    outermost one blends roof and ground; outlines shared with another part are left out),
+    where a flat roof's parapet stands. Heights are the nDSM's maximum over each pixel
+    (:func:`cell_max` of ``native_ndsm``, the finer working grid of ``labels``' extent, so a
+    0.3 m parapet is not averaged away); the roof is their median over the part's
+    ``interior`` (:func:`part_interior`). ``gsd_m``: metres per pixel of ``labels``.
+    ``tilt`` (n, 2), m/m (from :func:`roof_forms`): a flat roof over sloping ground slopes in
+    the nDSM; each part's plane is taken out first, or the ring on its uphill side would
+    read as a parapet.
+    ``keep``: optional bool (n,), the labels to measure (the rest are NaN; cheaper). Ring
+    pixels within ``RIM_REACH_M`` of background that stands ``RIM_GROUND_MAX_M`` or more
+    above the ground (``RIM_CLEAR_M`` or more from every part: a crown, a car, a wall) are
+    left out: there the ring shows that object, not a parapet.
+    """
+    n = int(labels.max()) + 1
+    lab_f = labels.astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    outer = (labels > 0) & (cv2.erode(lab_f, k) == 0)  # touches the background
+    inner = np.where(outer, 0, labels).astype(np.float32)
+    ring = (inner > 0) & (cv2.erode(inner, k) == 0) & (cv2.dilate(lab_f, k) == lab_f)
+    ring &= cv2.erode(np.where(labels > 0, lab_f, np.float32(n)), k) == lab_f  # not shared
+    roof_lab = np.where(interior, labels, 0)
+    ring_lab = np.where(ring, labels, 0)
+    rows, cols = np.nonzero(labels > 0) if keep is None else np.nonzero(keep[labels])
+    rim, roof = np.full(n, np.nan), np.full(n, np.nan)
+    if not rows.size:
+        return rim, roof
+    # the kept parts' bounding box, at whole fine pixels (the grids share the box's corner)
+    f = native_ndsm.shape[0] / labels.shape[0]
+    step = int(np.ceil(1.0 / (f - np.floor(f)))) if f != np.floor(f) else 1  # 2 for f = 2.5
+    # margin: the fine maximum's pixel, and the reach of the tall-background test below
+    clear_px, reach_px = (int(np.ceil(m / gsd_m)) for m in (RIM_CLEAR_M, RIM_REACH_M))
+    margin = clear_px + reach_px + 1
+    lo, hi = [], []
+    for v, size in ((rows, labels.shape[0]), (cols, labels.shape[1])):
+        start = max(int(v.min()) - margin, 0) // step * step
+        lo.append(start)
+        hi.append(min(start + -(-(int(v.max()) + 1 + margin - start) // step) * step, size))
+    (r0, c0), (r1, c1) = lo, hi
+    box = np.s_[r0:r1, c0:c1]
+    fine = native_ndsm[round(r0 * f) : round(r1 * f), round(c0 * f) : round(c1 * f)]
+    z = cell_max(fine, (r1 - r0, c1 - c0)).astype(np.float64)
+    lab, roof_lab, ring_lab = labels[box], roof_lab[box], ring_lab[box]
+    # where a crown, a car or another unlabelled object stands beside the outline, the ring
+    # reads it rather than a parapet: only the outline against open ground counts
+    far = cv2.dilate((lab > 0).view(np.uint8), _disc(clear_px)) == 0
+    tall = (far & (z >= RIM_GROUND_MAX_M)).view(np.uint8)
+    ring_lab = np.where(cv2.dilate(tall, _disc(reach_px)) > 0, 0, ring_lab)
+    if keep is not None:
+        roof_lab, ring_lab = (np.where(keep[v], v, 0) for v in (roof_lab, ring_lab))
+    plane = None
+    if tilt is not None:  # each part's plane through the box's corner, m
+        gx, gy = (np.nan_to_num(tilt[:n, i]) * gsd_m for i in (0, 1))
+        rr, cc = np.indices(lab.shape)
+        plane = gx[lab] * cc + gy[lab] * rr
+        z = z - plane
+    roof = _label_quantile(roof_lab, z, 0.5, n=n)
+    rim = _label_quantile(ring_lab, z, 0.5, n=n) - roof
+    if plane is not None:  # the roof's height at its interior's centroid
+        counts = np.maximum(np.bincount(roof_lab.ravel(), minlength=n), 1)
+        roof += np.bincount(roof_lab.ravel(), weights=plane.ravel(), minlength=n) / counts
+    return rim, roof
 
 
 def roof_forms(
@@ -789,6 +895,7 @@ def merge_building_parts(
     params: SegmentParams,
     gsd_m: float | None = None,
     levels: np.ndarray | None = None,
+    native_ndsm: np.ndarray | None = None,
 ) -> np.ndarray:
     """Cut instances on roof-colour edges, then re-merge split parts of one building by roof
     material (needs red, green, blue).
@@ -800,7 +907,8 @@ def merge_building_parts(
     ``merge_wrapped_share`` (:func:`merge_wrapped`), then ``merge_colour_max``
     (:func:`merge_similar_neighbours`), then, with ``levels`` (from
     :func:`label_instances`), :func:`merge_lone_levels`; without imagery the labels
-    are returned unchanged.
+    are returned unchanged. ``native_ndsm``: the nDSM on the (finer) grid ``labels`` were
+    resampled from, for ``merge_parapet_m`` (:func:`parapet_rims`).
     """
     if not all(c in layers for c in ("red", "green", "blue")):
         return labels
@@ -834,6 +942,14 @@ def merge_building_parts(
         if pitched is not None and None not in (params.merge_ridge_cos, params.split_step_m):
             slope = params.merge_pitch_slope
             ridge = (layers["ndsm"], slope, params.merge_ridge_cos, params.split_step_m)
+        rims = None
+        if pitched is not None and params.merge_parapet_m is not None and gsd_m is not None:
+            z_native = layers["ndsm"] if native_ndsm is None else native_ndsm
+
+            def measure(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                return parapet_rims(labels, z_native, interior, gsd_m, tilt, keep=keep)
+
+            rims = (measure, params.merge_parapet_m, params.merge_parapet_step_m)
         labels = merge_same_material(
             labels,
             rgb,
@@ -844,6 +960,7 @@ def merge_building_parts(
             shadow,
             ridge,
             units,
+            rims,
         )
     if params.merge_wrapped_share is not None:
         labels = merge_wrapped(labels, params.merge_wrapped_share)

@@ -135,6 +135,20 @@ class SegmentParams(BaseModel):
         "(split_step_m) are the planes of one gable or hip and re-merge whatever their "
         "colours (the shaded plane is lit by the sky alone); None = off.",
     )
+    merge_parapet_m: float | None = Field(
+        0.25,
+        description="With merge_pitch_slope: two touching flat parts whose roofs lie "
+        "merge_parapet_step_m or more apart do not re-merge by material when either is ringed "
+        "by a parapet this tall (median height, m, of the ring 1-2 model pixels inside its "
+        "outline against the ground, above its roof plane): a parapet marks the edge of a "
+        "whole roof (0.25 chosen on validation seeds 901-905, 1101-1105); None = off.",
+    )
+    merge_parapet_step_m: float = Field(
+        1.5,
+        gt=0.0,
+        description="Height difference (m) of two flat parts' roofs from which merge_parapet_m "
+        "applies: smaller steps split one roof over noise or sloping ground.",
+    )
     merge_wrapped_share: float | None = Field(
         0.7,
         description="After the material re-merge, a part merges with the neighbour holding at "

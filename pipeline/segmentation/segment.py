@@ -323,7 +323,9 @@ def segment_window(
             min_area_m2=params.min_area_m2,
         )
         if interior is not None:  # split parts of one roof (same material) merge again
-            labels_m = merge_building_parts(labels_m, m, params, card.gsd_m, levels_m)
+            labels_m = merge_building_parts(
+                labels_m, m, params, card.gsd_m, levels_m, native_ndsm=layers["ndsm"]
+            )
         if residual_m is not None:
             labels_m = drop_nonplanar(
                 labels_m, residual_m, params.planar_seed_max_m, params.planar_min_share
