@@ -628,41 +628,40 @@ def parapet_rims(
     left out: there the ring shows that object, not a parapet.
     """
     n = int(labels.max()) + 1
-    lab_f = labels.astype(np.float32)
-    k = np.ones((3, 3), np.uint8)
-    outer = (labels > 0) & (cv2.erode(lab_f, k) == 0)  # touches the background
-    inner = np.where(outer, 0, labels).astype(np.float32)
-    ring = (inner > 0) & (cv2.erode(inner, k) == 0) & (cv2.dilate(lab_f, k) == lab_f)
-    ring &= cv2.erode(np.where(labels > 0, lab_f, np.float32(n)), k) == lab_f  # not shared
-    roof_lab = np.where(interior, labels, 0)
-    ring_lab = np.where(ring, labels, 0)
-    rows, cols = np.nonzero(labels > 0) if keep is None else np.nonzero(keep[labels])
     rim, roof = np.full(n, np.nan), np.full(n, np.nan)
-    if not rows.size:
+    boxes = ndimage.find_objects(labels)
+    kept = [b for i, b in enumerate(boxes, 1) if b is not None and (keep is None or keep[i])]
+    if not kept:
         return rim, roof
-    # the kept parts' bounding box, at whole fine pixels (the grids share the box's corner)
+    # the kept parts' bounding box with a margin for the tests below, its corner on whole
+    # fine pixels (the two grids share it)
     f = native_ndsm.shape[0] / labels.shape[0]
     step = int(np.ceil(1.0 / (f - np.floor(f)))) if f != np.floor(f) else 1  # 2 for f = 2.5
-    # margin: the fine maximum's pixel, and the reach of the tall-background test below
     clear_px, reach_px = (int(np.ceil(m / gsd_m)) for m in (RIM_CLEAR_M, RIM_REACH_M))
-    margin = clear_px + reach_px + 1
-    lo, hi = [], []
-    for v, size in ((rows, labels.shape[0]), (cols, labels.shape[1])):
-        start = max(int(v.min()) - margin, 0) // step * step
-        lo.append(start)
-        hi.append(min(start + -(-(int(v.max()) + 1 + margin - start) // step) * step, size))
-    (r0, c0), (r1, c1) = lo, hi
-    box = np.s_[r0:r1, c0:c1]
+    margin = clear_px + reach_px + 2
+    span = []
+    for ax in (0, 1):
+        start = max(min(b[ax].start for b in kept) - margin, 0) // step * step
+        stop = max(b[ax].stop for b in kept) + margin
+        span.append((start, min(start + -(-(stop - start) // step) * step, labels.shape[ax])))
+    (r0, r1), (c0, c1) = span
+    lab = labels[r0:r1, c0:c1]
     fine = native_ndsm[round(r0 * f) : round(r1 * f), round(c0 * f) : round(c1 * f)]
-    z = cell_max(fine, (r1 - r0, c1 - c0)).astype(np.float64)
-    lab, roof_lab, ring_lab = labels[box], roof_lab[box], ring_lab[box]
+    z = cell_max(fine, lab.shape)
+    lab_f = lab.astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    outer = (lab > 0) & (cv2.erode(lab_f, k) == 0)  # touches the background
+    inner = np.where(outer, 0, lab).astype(np.float32)
+    ring = (inner > 0) & (cv2.erode(inner, k) == 0) & (cv2.dilate(lab_f, k) == lab_f)
+    ring &= cv2.erode(np.where(lab > 0, lab_f, np.float32(n)), k) == lab_f  # not shared
     # where a crown, a car or another unlabelled object stands beside the outline, the ring
     # reads it rather than a parapet: only the outline against open ground counts
     far = cv2.dilate((lab > 0).view(np.uint8), _disc(clear_px)) == 0
     tall = (far & (z >= RIM_GROUND_MAX_M)).view(np.uint8)
-    ring_lab = np.where(cv2.dilate(tall, _disc(reach_px)) > 0, 0, ring_lab)
-    if keep is not None:
-        roof_lab, ring_lab = (np.where(keep[v], v, 0) for v in (roof_lab, ring_lab))
+    ring &= cv2.dilate(tall, _disc(reach_px)) == 0
+    measured = lab if keep is None else np.where(keep[lab], lab, 0)
+    roof_lab = np.where(interior[r0:r1, c0:c1], measured, 0)
+    ring_lab = np.where(ring, measured, 0)
     plane = None
     if tilt is not None:  # each part's plane through the box's corner, m
         gx, gy = (np.nan_to_num(tilt[:n, i]) * gsd_m for i in (0, 1))
