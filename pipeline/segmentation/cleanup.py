@@ -536,14 +536,15 @@ def merge_same_material(
                 cos_max=cos_max,
                 step_m=step_m,
             )
-        check = same & (pitched[a] == 0) & (pitched[b] == 0)
-        if rims is not None and check.any():
+        if rims is not None:
             measure, rim_min, step_m = rims
-            keep = np.zeros(len(f), bool)
-            keep[a[check]] = keep[b[check]] = True
-            rim, roof = measure(keep)
-            ringed = (rim[a] >= rim_min) | (rim[b] >= rim_min)  # NaN: no ring, no parapet
-            same &= ~(check & (np.abs(roof[a] - roof[b]) >= step_m) & ringed)
+            check = same & (pitched[a] == 0) & (pitched[b] == 0)
+            if check.any():
+                keep = np.zeros(len(f), bool)
+                keep[a[check]] = keep[b[check]] = True
+                rim, roof = measure(keep)
+                ringed = (rim[a] >= rim_min) | (rim[b] >= rim_min)  # NaN: no ring, no parapet
+                same &= ~(check & (np.abs(roof[a] - roof[b]) >= step_m) & ringed)
     return merge_pairs(labels, pairs[same])
 
 
@@ -633,10 +634,11 @@ def parapet_rims(
     kept = [b for i, b in enumerate(boxes, 1) if b is not None and (keep is None or keep[i])]
     if not kept:
         return rim, roof
-    # the kept parts' bounding box with a margin for the tests below, its corner on whole
-    # fine pixels (the two grids share it)
+    # the kept parts' bounding box with a margin for the tests below; its corner at a multiple
+    # of ``step`` model pixels lies on a whole fine pixel when the ratio allows (2 for 2.5),
+    # so the crop's maxima are the whole window's
     f = native_ndsm.shape[0] / labels.shape[0]
-    step = int(np.ceil(1.0 / (f - np.floor(f)))) if f != np.floor(f) else 1  # 2 for f = 2.5
+    step = next((s for s in range(1, 11) if abs(s * f - round(s * f)) < 1e-6), 1)
     clear_px, reach_px = (int(np.ceil(m / gsd_m)) for m in (RIM_CLEAR_M, RIM_REACH_M))
     margin = clear_px + reach_px + 2
     span = []

@@ -139,15 +139,15 @@ class SegmentParams(BaseModel):
         0.25,
         description="With merge_pitch_slope: two touching flat parts whose roofs lie "
         "merge_parapet_step_m or more apart do not re-merge by material when either is ringed "
-        "by a parapet this tall (median height, m, of the ring 1-2 model pixels inside its "
-        "outline against the ground, above its roof plane): a parapet marks the edge of a "
-        "whole roof (0.25 chosen on validation seeds 901-905, 1101-1105); None = off.",
+        "by a parapet this tall (median height, m, above its roof plane of the second model "
+        "pixel in from its outline against open ground): a parapet marks the edge of a whole "
+        "roof (0.25 chosen on the cross-check's seeds 901-905, 1101-1105); None = off.",
     )
     merge_parapet_step_m: float = Field(
         1.5,
         gt=0.0,
         description="Height difference (m) of two flat parts' roofs from which merge_parapet_m "
-        "applies: smaller steps split one roof over noise or sloping ground.",
+        "applies: smaller steps split one roof over noise or sloping ground (chosen with it).",
     )
     merge_wrapped_share: float | None = Field(
         0.7,
