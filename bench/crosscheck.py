@@ -16,7 +16,7 @@ Modes:
   Seeds run one after the other; ``--reuse`` keeps the detections (``stages/heights``) of an
   earlier run and reruns only the crosscheck stage's task (for iterating on the cross-check).
 - ``realdata``: records vs crude nDSM blobs on Alexandria (the pipeline's own detections:
-  run ``twin run workflows/alexandria.yaml``).
+  ``twin workflow alexandria && twin run alexandria.yaml``).
 
 Usage: ``python bench/crosscheck.py speed [--n 100000] [--repeat 3]``,
 ``python bench/crosscheck.py accuracy [--seeds 101-110] [--shift 1.2,-0.7]``,

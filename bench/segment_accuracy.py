@@ -9,9 +9,10 @@
 
 ``synthetic``: 400 m x 400 m at 0.1 m samples of seeds never used in training (training uses
 1000+, validation 1900+), scored against truth/buildings.geojson.
-``real``: working-grid rasters of ``twin run workflows/montpellier.yaml --out /tmp/mtp`` and
-``twin run workflows/delft.yaml --out /tmp/delft``; labels are the class-6 (building) cells of
-classes.tif, and for Delft also the BGT footprints (bgt_pand.sqlite).
+``real``: working-grid rasters of ``twin run montpellier.yaml --out /tmp/mtp`` and
+``twin run delft.yaml --out /tmp/delft`` (each written by ``twin workflow NAME``); labels
+are the class-6 (building) cells of classes.tif, and for Delft also the BGT footprints
+(bgt_pand.sqlite).
 Each mode: ``fused`` (model x gates), ``model`` (model alone), ``rule`` (nDSM rule alone).
 """
 
@@ -201,7 +202,7 @@ def ndvi(a: argparse.Namespace) -> list[dict]:
     """Montpellier, default fused path: pixel IoU against class 6 by the NDVI gate's centre,
     without and with the lidar split-pulse gate.
 
-    Reads the run of ``workflows/montpellier.yaml`` (``--mtp``; its ``rasters/nir.tif`` is the
+    Reads the run of ``twin workflow montpellier`` (``--mtp``; its ``rasters/nir.tif`` is the
     colour-infrared image given as ``inputs.nir``) and segments it with ``ndvi_max`` None (no
     gate), -0.05 ... 0.3; also the NDVI percentiles of class-6 and class-5 cells.
     """
@@ -210,7 +211,7 @@ def ndvi(a: argparse.Namespace) -> list[dict]:
     out = a.mtp
     r, t, crs = _read_out(out)
     if "nir" not in r:
-        raise SystemExit(f"{out}/rasters/nir.tif missing: run workflows/montpellier.yaml there")
+        raise SystemExit(f"{out}/rasters/nir.tif missing: run `twin workflow montpellier` there")
     with rasterio.open(out / "rasters" / "ndsm.tif") as src:
         valid = (src.read_masks(1) > 0, src.transform)
     tg, tmask, tt = footprints_from_class_raster(out / "rasters" / "classes.tif")

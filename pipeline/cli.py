@@ -51,7 +51,7 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
         description="Run every stage of a workflow. Tasks whose inputs, parameters and pipeline "
         "version are unchanged are taken from the cache in OUT.",
         epilog=_examples("""
-            twin run workflows/sample.yaml
+            twin run demo/workflow.yaml
             twin run survey/workflow.yaml --out /data/twin --workers 2
             twin run survey/workflow.yaml --scheduler tcp://10.0.0.5:8786
             twin run survey/workflow.yaml --stages ingest --force
@@ -137,6 +137,41 @@ def _cmd_sample(args: argparse.Namespace) -> int:
         records_shift_m=args.records_shift_m,
     )
     print(f"sample survey written to {args.dir}; run it with: twin run {paths.workflow}")
+    return EXIT_OK
+
+
+def _add_workflow(sub: argparse._SubParsersAction) -> None:
+    from pipeline.datasets import DATASETS
+
+    names = "\n".join(f"  {d.name:20} {d.title}" for d in DATASETS.values())
+    p = sub.add_parser(
+        "workflow",
+        parents=[common_options()],
+        help="write the workflow of a bundled real dataset (read in place from --data)",
+        description="Write a workflow YAML that reads one of the small real datasets in place "
+        "(the data are never copied). Datasets:\n" + names,
+        epilog=_examples("""
+            twin workflow delft --data ../shared/data --out delft.yaml && twin run delft.yaml
+            TWIN_SHARED_DATA=/data/shared twin workflow montpellier
+        """),
+        formatter_class=_formatter,
+    )
+    p.add_argument("name", choices=sorted(DATASETS), metavar="NAME", help="dataset (see above)")
+    p.add_argument(
+        "--data",
+        type=Path,
+        help="the shared data folder (default: $TWIN_SHARED_DATA, else ../shared/data)",
+    )
+    p.add_argument("--out", type=Path, help="workflow file to write (default: NAME.yaml)")
+    p.set_defaults(func=_cmd_workflow)
+
+
+def _cmd_workflow(args: argparse.Namespace) -> int:
+    from pipeline.datasets import default_data_dir, write_dataset_workflow
+
+    dest = args.out or Path(f"{args.name}.yaml")
+    write_dataset_workflow(args.name, args.data or default_data_dir(), dest)
+    print(f"workflow written to {dest}; run it with: twin run {dest}")
     return EXIT_OK
 
 
@@ -232,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="twin-pipeline: turn a UAV survey into an AR-ready digital twin.",
         epilog=_examples("""
             twin sample demo && twin run demo/workflow.yaml
-            twin run workflows/delft.yaml --workers 2
+            twin workflow delft --data ../shared/data && twin run delft.yaml --workers 2
             twin schema --check
         """)
         + "\n\nexit codes: 0 success, 1 a check found problems, 2 user error",
@@ -245,6 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _add_run(sub)
     _add_sample(sub)
+    _add_workflow(sub)
     _add_schema(sub)
     _add_eval(sub)
     try:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -23,3 +24,21 @@ def shared_data() -> Path:
     if not path.is_dir():
         pytest.skip(f"real data not found at {path} (set TWIN_SHARED_DATA to its folder)")
     return path
+
+
+@pytest.fixture(scope="session")
+def shared_workflow(
+    shared_data: Path, tmp_path_factory: pytest.TempPathFactory
+) -> Callable[[str], Path]:
+    """Writes ``twin workflow NAME`` for the real data into a temporary folder; returns its path."""
+    from pipeline.datasets import write_dataset_workflow
+
+    folder = tmp_path_factory.mktemp("workflows")
+
+    def write(name: str) -> Path:
+        dest = folder / f"{name}.yaml"
+        if not dest.exists():
+            write_dataset_workflow(name, shared_data, dest)
+        return dest
+
+    return write

@@ -12,7 +12,6 @@ Two kinds of checks:
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -26,8 +25,6 @@ from pipeline.crosscheck.evaluate import load_result
 from pipeline.io.vector import decode_nested, read_layer
 
 pytestmark = pytest.mark.realdata
-
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _perturbed(frame, shift, drop):
@@ -81,15 +78,14 @@ WORKFLOWS = {
 
 
 @pytest.fixture(scope="module", params=sorted(WORKFLOWS))
-def pipeline_run(request, shared_data: Path, tmp_path_factory) -> tuple[str, Path]:
-    """``twin run`` of a bundled real-data workflow up to the crosscheck stage."""
+def pipeline_run(request, shared_workflow, tmp_path_factory) -> tuple[str, Path]:
+    """``twin run`` of a real dataset's ``twin workflow`` up to the crosscheck stage."""
     name = request.param
     out = tmp_path_factory.mktemp(f"xc_{name}")
-    env = {**os.environ, "TWIN_SHARED_DATA": str(shared_data)}
-    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(REPO / "workflows" / f"{name}.yaml")]
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(shared_workflow(name))]
     cmd += ["--out", str(out), "--workers", "1"]
     cmd += ["--stages", "ingest,tile,segment,heights,crosscheck", "--log-level", "WARNING"]
-    done = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    done = subprocess.run(cmd, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr[-3000:]
     return name, out
 

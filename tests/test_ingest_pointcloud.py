@@ -16,9 +16,6 @@ from pipeline.cli import main
 from pipeline.pointcloud.synthetic import ground_z, synthetic_points, write_las
 from pipeline.runner import RunOptions, run_workflow
 
-WORKFLOWS = Path(__file__).resolve().parents[1] / "workflows"
-
-
 CANOPY = (40.0, 44.0, 46.0, 50.0, 6.0)  # east tile, local metres: x 1100-1106, y 2044-2050
 
 
@@ -178,8 +175,10 @@ def test_rerun_of_a_point_cloud_survey_executes_nothing(tmp_path: Path) -> None:
 
 @pytest.mark.realdata
 @pytest.mark.slow
-def test_montpellier_workflow_against_ign_rasters(shared_data: Path, tmp_path: Path) -> None:
-    res = run_workflow(WORKFLOWS / "montpellier.yaml", RunOptions(out=tmp_path, workers=2))
+def test_montpellier_workflow_against_ign_rasters(
+    shared_data: Path, shared_workflow, tmp_path: Path
+) -> None:
+    res = run_workflow(shared_workflow("montpellier"), RunOptions(out=tmp_path, workers=2))
     m = res.manifest
     assert m.vertical_datum == "EPSG:5720" and "ortho" in m.artifacts  # RGB from BD ORTHO
     ref = shared_data / "montpellier" / "reference"
@@ -200,11 +199,13 @@ def test_montpellier_workflow_against_ign_rasters(shared_data: Path, tmp_path: P
 
 @pytest.mark.realdata
 @pytest.mark.slow
-def test_delft_workflow_ndsm_under_bgt_footprints(shared_data: Path, tmp_path: Path) -> None:
+def test_delft_workflow_ndsm_under_bgt_footprints(
+    shared_data: Path, shared_workflow, tmp_path: Path
+) -> None:
     import geopandas as gpd
     from rasterio.features import rasterize
 
-    res = run_workflow(WORKFLOWS / "delft.yaml", RunOptions(out=tmp_path, workers=2))
+    res = run_workflow(shared_workflow("delft"), RunOptions(out=tmp_path, workers=2))
     m = res.manifest
     assert m.vertical_datum == "EPSG:5709" and m.working_crs == "EPSG:28992"
     bgt = gpd.read_file(shared_data / "delft" / "bgt_pand.sqlite").to_crs(28992)

@@ -10,12 +10,13 @@ import rasterio
 
 from pipeline.runner import RunOptions, run_workflow
 
-WORKFLOWS = Path(__file__).resolve().parents[1] / "workflows"
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
 
-def test_alexandria_dsm_dtm_pass_through_unchanged(shared_data: Path, tmp_path: Path) -> None:
-    res = run_workflow(WORKFLOWS / "alexandria.yaml", RunOptions(out=tmp_path, workers=1))
+def test_alexandria_dsm_dtm_pass_through_unchanged(
+    shared_data: Path, shared_workflow, tmp_path: Path
+) -> None:
+    res = run_workflow(shared_workflow("alexandria"), RunOptions(out=tmp_path, workers=1))
     m = res.manifest
     assert m.working_crs == "EPSG:26918" and m.grid.resolution_m == 2.0
     for layer in ("dsm", "dtm"):
@@ -31,9 +32,10 @@ def test_alexandria_dsm_dtm_pass_through_unchanged(shared_data: Path, tmp_path: 
 
 
 def test_montpellier_ortho_keeps_white_pixels_and_its_equivalent_crs(
-    shared_data: Path, tmp_path: Path
+    shared_data: Path, shared_workflow, tmp_path: Path
 ) -> None:
-    res = run_workflow(WORKFLOWS / "montpellier-rasters.yaml", RunOptions(out=tmp_path, workers=1))
+    wf = shared_workflow("montpellier-rasters")
+    res = run_workflow(wf, RunOptions(out=tmp_path, workers=1))
     m = res.manifest
     ortho_info = next(r for r in m.rasters if r.role == "orthophoto")
     # Non-authority WKT ("EPSG:2154" on an unnamed datum) recognised as Lambert-93: no warp.

@@ -3,7 +3,7 @@
 Delft: AHN3 lidar without colour (the nDSM path; labels: class-6 points and BGT footprints).
 Montpellier tile 77055_627760: BD ORTHO RGB and IRC + LiDAR HD (the RGB + nDSM path; labels:
 class 6). Delft's rasters are made here from the LAZ files at 0.5 m with the point-cloud stage's
-functions; Montpellier's by ``workflows/montpellier.yaml`` (ingest, tile, segment).
+functions; Montpellier's by ``twin workflow montpellier`` (ingest, tile, segment).
 
 Measured values and the issue's targets are in docs/segmentation.md ("Real data"). Asserted
 are only behaviours the code meets (with a small margin below the measured value); the unmet
@@ -155,8 +155,8 @@ def test_delft_object_f1_target_bgt(delft: dict) -> None:
 
 
 @pytest.fixture(scope="module")
-def montpellier(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
-    """``workflows/montpellier.yaml`` through ingest, tile and segment (its LAZ tiles, the RGB
+def montpellier(shared_workflow, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """``twin workflow montpellier`` through ingest, tile and segment (its LAZ tiles, the RGB
     orthophoto and the colour-infrared one as ``inputs.nir``), and its working-grid rasters."""
     import geopandas as gpd
     import rasterio
@@ -164,7 +164,7 @@ def montpellier(shared_data: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     from pipeline.evaluation import footprints_from_class_raster
     from pipeline.runner import RunOptions, run_workflow
 
-    workflow = Path(__file__).parents[1] / "workflows" / "montpellier.yaml"
+    workflow = shared_workflow("montpellier")
     out = tmp_path_factory.mktemp("montpellier")
     res = run_workflow(workflow, RunOptions(out=out, workers=1, stages="ingest,tile,segment"))
     rasters = {}
