@@ -420,6 +420,55 @@ def ridge_pairs(
     return ridge & (dz[one][pos] < step_m * count[one][pos])
 
 
+def edge_steps(labels: np.ndarray, ndsm: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """(k,) per touching pair (``pairs`` from :func:`touching_pairs`): the nDSM step across
+    their shared edge, m: the absolute difference between the median height of ``a``'s pixels
+    2 px from ``b`` (Chebyshev) and that of ``b``'s pixels 2 px from ``a``. The pixels next
+    to the edge blend both sides and are left out. NaN where either side has no such pixel.
+    """
+    out = np.full(len(pairs), np.nan)
+    if not len(pairs):
+        return out
+    n = int(labels.max()) + 1
+    lab_f = labels.astype(np.float32)
+    k = np.ones((5, 5), np.uint8)
+    measured = np.zeros(n, bool)
+    measured[pairs.ravel()] = True
+    # pixels of the measured parts with anything else (background or a part) within 2 px
+    rows, cols = np.nonzero(measured[labels] & (cv2.dilate(lab_f, k) != cv2.erode(lab_f, k)))
+    wp = labels.shape[1] + 4
+    flat = np.pad(labels, 2).ravel()
+    at = (rows + 2) * wp + cols + 2
+    src = flat[at].astype(np.int64)
+
+    def near(radius: int) -> np.ndarray:
+        """codes ``pixel * n + other`` for every other part at Chebyshev distance ``radius``."""
+        codes = []
+        for dy in range(-radius, radius + 1):
+            for dx in range(-radius, radius + 1):
+                if max(abs(dy), abs(dx)) == radius:
+                    other = flat[at + dy * wp + dx].astype(np.int64)
+                    hit = (other > 0) & (other != src)
+                    codes.append(np.flatnonzero(hit) * n + other[hit])
+        return np.unique(np.concatenate(codes))
+
+    band = np.setdiff1d(near(2), near(1), assume_unique=True)
+    if not band.size:
+        return out
+    pix, other = np.divmod(band, n)
+    side, group = np.unique(src[pix] * n + other, return_inverse=True)  # (part, toward)
+    z = np.nan_to_num(np.asarray(ndsm, np.float32), nan=0.0)[rows[pix], cols[pix]]
+    median = _label_quantile(group + 1, z, 0.5, n=len(side) + 1)[1:]
+
+    def lookup(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        key = a.astype(np.int64) * n + b
+        pos = np.minimum(np.searchsorted(side, key), len(side) - 1)
+        return np.where(side[pos] == key, median[pos], np.nan)
+
+    a, b = pairs[:, 0], pairs[:, 1]
+    return np.abs(lookup(a, b) - lookup(b, a))
+
+
 def _mean_colours(labels: np.ndarray, colour: np.ndarray) -> np.ndarray:
     """(n, C) mean colour per label (NaN counted as 0: nodata pixels are not building)."""
     n = int(labels.max()) + 1
@@ -455,6 +504,7 @@ def merge_same_material(
     ridge: tuple[np.ndarray, float, float, float] | None = None,
     units: tuple[np.ndarray, float] | None = None,
     rims: tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float, float] | None = None,
+    pitched_step: tuple[np.ndarray, float] | None = None,
 ) -> np.ndarray:
     """Merge touching instances whose roofs have the same chromaticity.
 
@@ -497,6 +547,11 @@ def merge_same_material(
     measured). Two flat parts at levels ``step_m`` or more apart, one of them ringed by a
     parapet of ``rim_min`` or more, are two buildings of one material: a parapet marks the
     edge of a whole roof, and the levels of one multi-level building have none.
+
+    ``pitched_step``: optional ``(ndsm, step_m)`` (needs ``pitched``): two pitched parts whose
+    roofs step by ``step_m`` (m) or more across their shared edge (:func:`edge_steps`) are two
+    buildings of one material: one pitched roof (its planes, its wings) is continuous, with no
+    wall inside it. Ridge pairs keep their own step test.
     """
     if int(labels.max()) < 2:
         return labels
@@ -524,6 +579,13 @@ def merge_same_material(
             flat = (pitched[a] == 0) & (pitched[b] == 0)
             # NaN tilt (no interior) compares False: never splits a pair
             same &= ~(flat & (np.linalg.norm(tilt[a] - tilt[b], axis=1) >= tilt_max))
+        if pitched_step is not None:
+            ndsm, step_m = pitched_step
+            check = same & (pitched[a] == 1) & (pitched[b] == 1)
+            if check.any():
+                step = np.zeros(len(pairs))
+                step[check] = edge_steps(labels, ndsm, pairs[check])
+                same &= ~(step >= step_m)  # NaN: no band to compare, merge as before
         if ridge is not None and tilt is not None:
             ndsm, slope_min, cos_max, step_m = ridge
             same |= ridge_pairs(
@@ -903,8 +965,9 @@ def merge_building_parts(
 
     ``split_chroma_step`` (:func:`split_on_colour_edges`, needs ``gsd_m``: metres per pixel of
     ``labels``) first, then ``merge_chroma_max`` with ``merge_pitch_slope``,
-    ``merge_tilt_max`` and ``merge_shadow_ratio`` (:func:`merge_same_material`,
-    :func:`roof_forms`, :func:`shadow_tint`; need ``layers["ndsm"]`` and ``gsd_m``), then
+    ``merge_tilt_max``, ``merge_shadow_ratio`` and ``merge_pitched_step_m``
+    (:func:`merge_same_material`, :func:`roof_forms`, :func:`shadow_tint`, :func:`edge_steps`;
+    need ``layers["ndsm"]`` and ``gsd_m``), then
     ``merge_wrapped_share`` (:func:`merge_wrapped`), then ``merge_colour_max``
     (:func:`merge_similar_neighbours`), then, with ``levels`` (from
     :func:`label_instances`), :func:`merge_lone_levels`; without imagery the labels
@@ -951,6 +1014,9 @@ def merge_building_parts(
                 return parapet_rims(labels, z_native, interior, gsd_m, tilt, keep=keep)
 
             rims = (measure, params.merge_parapet_m, params.merge_parapet_step_m)
+        pitched_step = None
+        if pitched is not None and params.merge_pitched_step_m is not None:
+            pitched_step = (layers["ndsm"], params.merge_pitched_step_m)
         labels = merge_same_material(
             labels,
             rgb,
@@ -962,6 +1028,7 @@ def merge_building_parts(
             ridge,
             units,
             rims,
+            pitched_step,
         )
     if params.merge_wrapped_share is not None:
         labels = merge_wrapped(labels, params.merge_wrapped_share)

@@ -149,6 +149,15 @@ class SegmentParams(BaseModel):
         description="Height difference (m) of two flat parts' roofs from which merge_parapet_m "
         "applies: smaller steps split one roof over noise or sloping ground (chosen with it).",
     )
+    merge_pitched_step_m: float | None = Field(
+        2.5,
+        description="With merge_pitch_slope: two touching pitched parts whose roofs step by "
+        "this much (m) across their shared edge (median nDSM of each part 2 model pixels from "
+        "it) do not re-merge by material: one pitched roof is continuous, so a wall between "
+        "two roofs of one material parts two buildings (2.5 chosen on the cross-check's seeds "
+        "901-905, 1101-1105: 156 merges within one roof at most 1.85, the two wrong ones 3.07 "
+        "and 3.53); None = off.",
+    )
     merge_wrapped_share: float | None = Field(
         0.7,
         description="After the material re-merge, a part merges with the neighbour holding at "
