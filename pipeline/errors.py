@@ -77,6 +77,11 @@ class OutputPathError(UserInputError):
     cannot hold folders, no permission)."""
 
 
+class OutputSpaceError(PipelineError, OSError):
+    """An output file could not be written because its file system is full (exit code 1:
+    the machine, not the input; the message names the file and the space left)."""
+
+
 class CRSError(InputDataError):
     """A coordinate reference system is missing, unsupported or inconsistent."""
 

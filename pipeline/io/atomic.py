@@ -7,17 +7,22 @@ so that :func:`remove_stale_temporaries` can clean what a killed run left behind
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import shutil
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import OutputPathError
+from pipeline.errors import OutputPathError, OutputSpaceError
 
 TMP_MARKER = ".tmp-"
+#: A writer failing with less than this free beside its file ran out of space. GDAL reports a
+#: full disk only as "Write failed" (the ENOSPC goes to its log), so the space left decides.
+LOW_SPACE_BYTES = 64 * 2**20
 
 
 def temporary_sibling(path: Path) -> Path:
@@ -54,11 +59,31 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, final)
-    except BaseException:
+    except BaseException as exc:
+        free = _free_bytes(final.parent)  # before the temporaries go: they hold the space
         # Some writers (GDAL) leave side files such as .aux.xml or .ovr next to the temporary.
         for leftover in final.parent.glob(tmp.name + "*"):
             leftover.unlink(missing_ok=True)
+        if _out_of_space(exc, free):
+            raise OutputSpaceError(
+                f"{final}: cannot write: no space left on its file system "
+                f"({(free or 0) / 2**20:.1f} MiB free); free space and rerun (finished "
+                f"tasks are not redone), or write the run elsewhere (--out) ({exc})"
+            ) from exc
         raise
+
+
+def _out_of_space(exc: BaseException, free: int | None) -> bool:
+    if not isinstance(exc, OSError) or isinstance(exc, OutputSpaceError):
+        return False
+    return exc.errno == errno.ENOSPC or (free is not None and free < LOW_SPACE_BYTES)
+
+
+def _free_bytes(folder: Path) -> int | None:
+    try:
+        return shutil.disk_usage(folder).free
+    except OSError:
+        return None
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> None:

@@ -11,7 +11,7 @@ from collections.abc import Iterator, Sequence
 from types import TracebackType
 
 from pipeline.errors import UserInputError
-from pipeline.runner.tasks import TaskSpec, TaskUserError, execute_task
+from pipeline.runner.tasks import TaskReportedError, TaskSpec, execute_task
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ class DaskExecutor:
         """Submit ``specs`` and yield ``(index, (output sums, payload))`` as each completes.
 
         A task's exception is re-raised here with its original type, a user error
-        (:class:`~pipeline.runner.tasks.TaskUserError`) without the worker's traceback (logged
+        (:class:`~pipeline.runner.tasks.TaskReportedError`) without the worker's traceback (logged
         at debug level); the tasks still pending are cancelled.
         """
         from distributed import as_completed
@@ -111,7 +111,7 @@ class DaskExecutor:
         try:
             for fut in as_completed(futures):
                 result = fut.result()
-                if isinstance(result, TaskUserError):
+                if isinstance(result, TaskReportedError):
                     log.debug("task %s failed on its worker:\n%s", fut.key, result.traceback)
                     raise result.error
                 yield futures[fut], result

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import StageError, UserInputError
+from pipeline.errors import OutputSpaceError, StageError, UserInputError
 from pipeline.io.checksum import sha256_file
 
 #: A task function: keyword arguments in, a small JSON-able payload out. It must write its
@@ -55,35 +55,37 @@ class TaskResult:
 
 
 @dataclass(frozen=True)
-class TaskUserError:
-    """A user error (bad input) of a task, returned as the task's result instead of raised.
+class TaskReportedError:
+    """A task's error whose message says all (a user error: bad input; a full disk), returned
+    as the task's result instead of raised.
 
-    Raised on the worker, dask would log it as a crashed task, retry it, and pickle it with its
-    cause chain, which fails for some library causes (GDAL/OGR errors), turning an exit code 2
-    into a bare crash. The executor raises ``error`` in the client; ``traceback`` is the
-    worker's, for debug logs.
+    Raised on the worker, dask would log it as a crashed task, retry it (a full disk stays
+    full), and pickle it with its cause chain, which fails for some library causes (GDAL/OGR
+    errors), turning it into a bare crash. The executor raises ``error`` in the client;
+    ``traceback`` is the worker's, for debug logs.
     """
 
-    error: UserInputError
+    error: UserInputError | OutputSpaceError
     traceback: str
 
 
 def execute_task(
     func: TaskFunc, kwargs: Mapping[str, Any], out_dir: str, outputs: tuple[str, ...]
-) -> tuple[dict[str, str], dict[str, Any]] | TaskUserError:
+) -> tuple[dict[str, str], dict[str, Any]] | TaskReportedError:
     """Run one task on a worker; return the outputs' checksums and the task's payload.
 
     A task whose file set is only known once it ran (the twin's tiles) lists the extra files,
     relative to OUT, under the payload key ``_outputs``; they are checksummed and cached too.
-    A :class:`~pipeline.errors.UserInputError` comes back as a :class:`TaskUserError`.
+    A :class:`~pipeline.errors.UserInputError` or :class:`~pipeline.errors.OutputSpaceError`
+    comes back as a :class:`TaskReportedError`.
     """
     try:
         payload = dict(func(**kwargs) or {})
-    except UserInputError as exc:
+    except (UserInputError, OutputSpaceError) as exc:
         # the message states its cause; the chain (library exceptions) stays on the worker
         trace = "".join(traceback.format_exception(exc))
         exc.__cause__ = exc.__context__ = exc.__traceback__ = None
-        return TaskUserError(exc, trace)
+        return TaskReportedError(exc, trace)
     extra = payload.pop("_outputs", [])
     sums: dict[str, str] = {}
     for rel in dict.fromkeys([*outputs, *extra]):
