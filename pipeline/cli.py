@@ -147,7 +147,7 @@ def _add_workflow(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "workflow",
         parents=[common_options()],
-        help="write the workflow of a bundled real dataset (read in place from --data)",
+        help="write a workflow reading one of the real datasets of --data in place",
         description="Write a workflow YAML that reads one of the small real datasets in place "
         "(the data are never copied). Datasets:\n" + names,
         epilog=_examples("""

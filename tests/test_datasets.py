@@ -77,6 +77,7 @@ def test_cli_writes_and_exits_2_on_bad_input(
     assert exc.value.code == 2
 
 
+@pytest.mark.realdata
 def test_the_real_data_has_every_file(shared_data: Path, tmp_path: Path) -> None:
     for name in DATASETS:
         write_dataset_workflow(name, shared_data, tmp_path / f"{name}.yaml")
