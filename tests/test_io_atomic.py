@@ -99,3 +99,27 @@ def test_a_full_disk_in_a_task_comes_back_as_its_result(tmp_path: Path) -> None:
     back = dask_pickle.loads(dask_pickle.dumps(result))
     assert type(back.error) is OutputSpaceError
     assert str(back.error) == "OUT/rasters/dsm.tif: cannot write: no space left"
+
+
+def test_a_geopackage_on_a_full_disk_is_named(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """pyogrio's GeoPackage writer on a full file system (measured on a 200 KiB tmpfs) raises
+    DataSourceError("Failed to commit transaction"), a RuntimeError."""
+    import geopandas as gpd
+    import pyogrio
+    import shapely
+    from pyogrio.errors import DataSourceError
+
+    from pipeline.io.vector import write_gpkg
+
+    def full_disk_write(*args, **kwargs):
+        raise DataSourceError("Failed to commit transaction")
+
+    monkeypatch.setattr(pyogrio, "write_dataframe", full_disk_write)
+    monkeypatch.setattr(shutil, "disk_usage", lambda _: Usage(10 * 2**30, 10 * 2**30, 0))
+    frame = gpd.GeoDataFrame({"id": ["b1"]}, geometry=[shapely.box(0, 0, 1, 1)], crs=5186)
+    final = tmp_path / "buildings.gpkg"
+    with pytest.raises(OutputSpaceError, match=r"buildings\.gpkg: cannot write: .*commit"):
+        write_gpkg({"buildings": frame}, final)
+    assert not final.exists() and not _leftovers(tmp_path)

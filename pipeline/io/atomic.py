@@ -17,11 +17,12 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from pipeline.errors import OutputPathError, OutputSpaceError
+from pipeline.errors import OutputPathError, OutputSpaceError, PipelineError
 
 TMP_MARKER = ".tmp-"
 #: A writer failing with less than this free beside its file ran out of space. GDAL reports a
-#: full disk only as "Write failed" (the ENOSPC goes to its log), so the space left decides.
+#: full disk only as "Write failed" (rasterio) or "Failed to commit transaction" (pyogrio's
+#: GeoPackage; the ENOSPC goes to GDAL's log), so the space left decides.
 LOW_SPACE_BYTES = 64 * 2**20
 
 
@@ -74,9 +75,12 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def _out_of_space(exc: BaseException, free: int | None) -> bool:
-    if not isinstance(exc, OSError) or isinstance(exc, OutputSpaceError):
+    if isinstance(exc, PipelineError):  # ours name their cause already
         return False
-    return exc.errno == errno.ENOSPC or (free is not None and free < LOW_SPACE_BYTES)
+    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        return True
+    # rasterio raises OSError subclasses, pyogrio and fiona RuntimeError subclasses
+    return isinstance(exc, OSError | RuntimeError) and free is not None and free < LOW_SPACE_BYTES
 
 
 def _free_bytes(folder: Path) -> int | None:
