@@ -82,7 +82,7 @@ DATASETS: dict[str, SharedDataset] = {
             },
             notes=(
                 "crs: RD New + NAP heights; the LAZ files state no CRS",
-                "grid.resolution_m 0.5: 13-15 points/m2 leave finer cells empty",
+                "grid.resolution_m 0.5: about 2.5 points per cell here (docs/pointcloud.md)",
                 "heights are orthometric (NAP): export needs the geoid (docs/export.md)",
             ),
         ),

@@ -9,6 +9,7 @@ from pipeline.segmentation.cleanup import (
     edge_steps,
     label_instances,
     merge_building_parts,
+    merge_same_material,
     touching_pairs,
 )
 from pipeline.segmentation.params import SegmentParams
@@ -81,8 +82,13 @@ def test_a_lower_wall_merges_and_a_stricter_step_parts() -> None:
 
 def test_parts_without_a_band_merge_as_before() -> None:
     """Parts touching by a single pixel row have no pixels 2 px from each other on one side:
-    no step is measured (NaN), and the pair is judged by material alone."""
+    no step is measured (NaN), and the pair is judged by material alone, even across a wall."""
     lab = np.zeros((20, 20), np.int32)
     lab[2:18, 2:10], lab[2:18, 10:11] = 1, 2
-    step = edge_steps(lab, np.zeros(lab.shape, np.float32), touching_pairs(lab))
+    ndsm = np.where(lab == 1, 5.0, np.where(lab == 2, 15.0, 0.0)).astype(np.float32)
+    step = edge_steps(lab, ndsm, touching_pairs(lab))
     assert np.isnan(step).all()
+    rgb = np.broadcast_to(np.array(TILE, np.float32)[:, None, None], (3, *lab.shape))
+    pitched = np.array([-1, 1, 1])
+    out = merge_same_material(lab, rgb, 0.02, pitched, pitched_step=(ndsm, 2.5))
+    assert out[5, 5] == out[5, 10] > 0

@@ -155,8 +155,8 @@ class SegmentParams(BaseModel):
         "this much (m) across their shared edge (median nDSM of each part 2 model pixels from "
         "it) do not re-merge by material: one pitched roof is continuous, so a wall between "
         "two roofs of one material parts two buildings (2.5 chosen on the cross-check's seeds "
-        "901-905, 1101-1105: 156 merges within one roof at most 1.85, the two wrong ones 3.07 "
-        "and 3.53); None = off.",
+        "901-905, 1101-1105: 156 merges within one roof at most 1.85, the wrong ones 1.23, "
+        "3.07 and 3.53); None = off.",
     )
     merge_wrapped_share: float | None = Field(
         0.7,
