@@ -41,6 +41,7 @@ from typing import Any
 import geopandas as gpd
 import numpy as np
 import shapely
+from shared_data import shared_data_dir
 
 from pipeline.crosscheck import CrosscheckParams, RecordsMapping, crosscheck, read_records
 from pipeline.crosscheck.coverage import coverage_from_raster
@@ -478,9 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     pp.add_argument("--workers", type=int, default=1)
     pp.add_argument("-v", "--verbose", action="store_true", help="print every error")
     rd = sub.add_parser("realdata")
-    rd.add_argument(
-        "--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared/data"
-    )
+    rd.add_argument("--data", type=Path, default=shared_data_dir())
     args = ap.parse_args(argv)
     if args.mode == "speed":
         speed(args.n, args.repeat, args.variants.split(","))

@@ -28,6 +28,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from shared_data import shared_data_dir  # noqa: E402
+
 PCTS = (50, 70, 90)
 
 
@@ -360,7 +362,7 @@ def main() -> None:
     s.add_argument("--work")
     for name in ("alexandria", "delft"):
         s = sub.add_parser(name)
-        s.add_argument("data", nargs="?", default=str(ROOT.parent / "shared" / "data"))
+        s.add_argument("data", nargs="?", default=str(shared_data_dir()))
         s.add_argument("--gsd", type=float, default=0.5)
         s.add_argument("--erosion-m", type=float, default=None, help="default: HeightsParams'")
     a = ap.parse_args()

@@ -1,6 +1,6 @@
 """Probe: does the multi-return share separate roofs from tree crowns on real lidar?
 
-Usage: python bench/multireturn_probe.py [DATA_DIR]   (default ../shared/data)
+Usage: python bench/multireturn_probe.py [DATA_DIR]   (default: see bench/shared_data.py)
 
 Montpellier (IGN LiDAR HD, EPSG:2154): the six test tiles rasterised on the 0.5 m working
 grid with cell edges on 0.25 + k * 0.5 m (cells centred on multiples of 0.5 m, as the ingest
@@ -31,6 +31,7 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from rasterio.windows import Window
 from scipy import ndimage
+from shared_data import shared_data_dir
 
 from pipeline.grid import WorkingGrid
 from pipeline.pointcloud import PointCloudParams, rasterise_records, scan_point_clouds
@@ -284,9 +285,7 @@ def site_grids(root: Path, gsd_m: float = 0.5) -> dict[str, Any]:
 
 
 def main(argv: list[str]) -> int:
-    root = (
-        Path(argv[1]) if len(argv) > 1 else Path(__file__).resolve().parents[2] / "shared" / "data"
-    )
+    root = shared_data_dir(argv[1] if len(argv) > 1 else None)
     sites = site_grids(root)
     mtp_files, grid, (r0, c0) = sites["montpellier"]
     mtp = _rasterise(mtp_files, grid)

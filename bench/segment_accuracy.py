@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import geopandas as gpd
@@ -28,6 +27,7 @@ import numpy as np
 import rasterio
 import shapely
 from rasterio.features import rasterize
+from shared_data import shared_data_dir
 
 from pipeline.evaluation import evaluate, footprints_from_class_raster, object_errors
 from pipeline.sample import generate_sample
@@ -261,9 +261,7 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/twin-bench-segment/test"))
     ap.add_argument("--mtp", type=Path, default=Path("/tmp/mtp"))
     ap.add_argument("--delft", type=Path, default=Path("/tmp/delft"))
-    ap.add_argument(
-        "--shared", type=Path, default=Path(os.environ.get("TWIN_SHARED_DATA", "/work/shared/data"))
-    )
+    ap.add_argument("--shared", type=Path, default=shared_data_dir())
     a = ap.parse_args()
     {"synthetic": synthetic, "real": real, "ndvi": ndvi}[a.what](a)
 
