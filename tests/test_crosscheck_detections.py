@@ -44,6 +44,20 @@ def test_missing_corner_is_not_an_offset() -> None:
     assert cls.rec_class.tolist() == ["offset", "offset"]
 
 
+def test_bleed_into_a_neighbour_is_not_an_offset() -> None:
+    # terraced pairs (6 x 10 m house against a 10 x 10 m one). At x = 0 the detection of
+    # the small house runs 1 m into its neighbour and lacks 0.7 m of its far end: its
+    # centroid moves 0.85 m and the shift lifts the IoU from 0.76 to 0.95, yet the record is
+    # right. At x = 100 the record is 1.5 m off and the detection bleeds 0.3 m: an offset.
+    rec = np.array([box(0, 0, 6, 10), box(6, 0, 10, 10), box(98.5, 0, 6, 10), box(106, 0, 10, 10)])
+    det = np.array(
+        [box(0.7, 0, 6.3, 10), box(7, 0, 9, 10), box(100, 0, 6.3, 10), box(106.3, 0, 9.7, 10)]
+    )
+    cls = classify(det, rec, overlaps(det, rec), np.ones(4), CrosscheckParams())
+    assert cls.rec_class.tolist() == ["matched", "matched", "offset", "matched"]
+    assert cls.rec_offset_e[2] == pytest.approx(-1.65)
+
+
 def _terraces(n_rows: int, shift: tuple[float, float]):
     """Rows of 4 terraced houses: one detection per row, one record per house (+ shift)."""
     dets, recs = [], []

@@ -88,6 +88,37 @@ def outside_records(
     return out
 
 
+def _offset_test(
+    detections: np.ndarray,
+    records: np.ndarray,
+    params: CrosscheckParams,
+    iou: np.ndarray | None = None,
+) -> np.ndarray:
+    """Per 1:1 pair (element-wise), whether the record is displaced against its detection.
+
+    The record's own displacement (centroid difference, metres) must be at least
+    ``offset_min_m``, the outlines must agree once the record is shifted back by it, and the
+    shift must explain the disagreement, not just nudge it: a detection missing a corner
+    moves its centroid too, but shifting the record removes little of 1 - IoU.
+    """
+    own = centroids(records) - centroids(detections)
+    dist = np.hypot(own[:, 0], own[:, 1])
+    back = translate_each(records, -own[:, 0], -own[:, 1])
+    iou_shifted = pair_iou(detections, back)
+    if iou is None:
+        iou = pair_iou(detections, records)
+    explained = (1.0 - iou_shifted) <= (1.0 - params.offset_explained_ratio) * (1.0 - iou)
+    return (dist >= params.offset_min_m) & (iou_shifted >= params.iou_threshold) & explained
+
+
+def _bleeding(ov: Overlaps, one: Overlaps, pairs: np.ndarray, n_det: int) -> Overlaps:
+    """The overlaps of the detections of 1:1 ``pairs`` (indices into ``one``) with records
+    other than their own partner."""
+    partner = np.full(n_det, -1, np.int64)
+    partner[one.det[pairs]] = one.rec[pairs]
+    return ov.subset((partner[ov.det] >= 0) & (ov.rec != partner[ov.det]))
+
+
 def _partner_by_largest(
     own: np.ndarray, other: np.ndarray, inter: np.ndarray, n: int
 ) -> np.ndarray:
@@ -170,18 +201,17 @@ def classify(
     free = ~taken_d[sig.det] & ~taken_r[sig.rec]
     rest = sig.subset(free)
     one = rest.subset(mutual_best(rest.det, rest.rec, rest.iou, n_det, n_rec))
-    d_c = centroids(detections[one.det])
-    r_c = centroids(records[one.rec])
-    own = r_c - d_c
-    dist = np.hypot(own[:, 0], own[:, 1])
-    back = translate_each(records[one.rec], -own[:, 0], -own[:, 1])
-    iou_shifted = pair_iou(detections[one.det], back)
-    thr = params.iou_threshold
-    # the shift must explain the disagreement, not just nudge it: a detection missing a
-    # corner moves its centroid too, but shifting the record removes little of 1 - IoU
-    explained = (1.0 - iou_shifted) <= (1.0 - params.offset_explained_ratio) * (1.0 - one.iou)
-    is_offset = (dist >= params.offset_min_m) & (iou_shifted >= thr) & explained
-    is_matched = ~is_offset & (one.iou >= thr)
+    own = centroids(records[one.rec]) - centroids(detections[one.det])
+    is_offset = _offset_test(detections[one.det], records[one.rec], params, one.iou)
+    # a detection that bled into a touching neighbour's record moved its centroid towards it
+    # and looks shifted: the shift must hold for the detection without that bleed too
+    cand = np.flatnonzero(is_offset)
+    others = _bleeding(ov, one, cand, n_det)
+    bled = cand[np.isin(one.det[cand], others.det)]
+    if len(bled):
+        own_part = outside_records(detections, records, others, 0.0)[one.det[bled]]
+        is_offset[bled] = _offset_test(own_part, records[one.rec[bled]], params)
+    is_matched = ~is_offset & (one.iou >= params.iou_threshold)
     cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
     ext = np.zeros(len(one), bool)
     det_unrecorded = np.full(n_det, None, dtype=object)
