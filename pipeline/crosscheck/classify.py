@@ -12,7 +12,8 @@ Classes (see docs/crosscheck.md):
 - 1:1 pairs (mutual best IoU among what is left, over significant overlaps):
   ``matched`` (IoU >= threshold, own displacement < ``offset_min_m``), ``offset`` (own
   displacement >= ``offset_min_m``, the outlines agree once shifted by it, and the shift
-  removes at least ``offset_explained_ratio`` of the disagreement 1 - IoU), or
+  removes at least ``offset_explained_ratio`` of the disagreement 1 - IoU; a detection that
+  overlaps other records passes this without its parts inside them too), or
   ``changed`` (overlapping but the outlines disagree even once shifted).
 - ``extended``: a 1:1 detection (``matched`` or ``changed``) with at least
   ``extended_ratio`` of its area (and ``extended_min_m2``) outside its record: it holds a
@@ -93,13 +94,14 @@ def _offset_test(
     records: np.ndarray,
     params: CrosscheckParams,
     iou: np.ndarray | None = None,
-) -> np.ndarray:
-    """Per 1:1 pair (element-wise), whether the record is displaced against its detection.
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per 1:1 pair (element-wise), whether the record is displaced against its detection,
+    and the record's own displacement (record minus detection centroid, (k, 2) metres).
 
-    The record's own displacement (centroid difference, metres) must be at least
-    ``offset_min_m``, the outlines must agree once the record is shifted back by it, and the
-    shift must explain the disagreement, not just nudge it: a detection missing a corner
-    moves its centroid too, but shifting the record removes little of 1 - IoU.
+    The displacement must be at least ``offset_min_m`` long, the outlines must agree once the
+    record is shifted back by it, and the shift must explain the disagreement, not just nudge
+    it: a detection missing a corner moves its centroid too, but shifting the record removes
+    little of 1 - IoU. ``iou``: the pairs' IoU when already known.
     """
     own = centroids(records) - centroids(detections)
     dist = np.hypot(own[:, 0], own[:, 1])
@@ -108,7 +110,8 @@ def _offset_test(
     if iou is None:
         iou = pair_iou(detections, records)
     explained = (1.0 - iou_shifted) <= (1.0 - params.offset_explained_ratio) * (1.0 - iou)
-    return (dist >= params.offset_min_m) & (iou_shifted >= params.iou_threshold) & explained
+    shifted = (dist >= params.offset_min_m) & (iou_shifted >= params.iou_threshold) & explained
+    return shifted, own
 
 
 def _bleeding(ov: Overlaps, one: Overlaps, pairs: np.ndarray, n_det: int) -> Overlaps:
@@ -201,8 +204,7 @@ def classify(
     free = ~taken_d[sig.det] & ~taken_r[sig.rec]
     rest = sig.subset(free)
     one = rest.subset(mutual_best(rest.det, rest.rec, rest.iou, n_det, n_rec))
-    own = centroids(records[one.rec]) - centroids(detections[one.det])
-    is_offset = _offset_test(detections[one.det], records[one.rec], params, one.iou)
+    is_offset, own = _offset_test(detections[one.det], records[one.rec], params, one.iou)
     # a detection that bled into a touching neighbour's record moved its centroid towards it
     # and looks shifted: the shift must hold for the detection without that bleed too
     cand = np.flatnonzero(is_offset)
@@ -210,7 +212,7 @@ def classify(
     bled = cand[np.isin(one.det[cand], others.det)]
     if len(bled):
         own_part = outside_records(detections, records, others, 0.0)[one.det[bled]]
-        is_offset[bled] = _offset_test(own_part, records[one.rec[bled]], params)
+        is_offset[bled] = _offset_test(own_part, records[one.rec[bled]], params)[0]
     is_matched = ~is_offset & (one.iou >= params.iou_threshold)
     cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
     ext = np.zeros(len(one), bool)
