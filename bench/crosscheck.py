@@ -41,12 +41,12 @@ from typing import Any
 import geopandas as gpd
 import numpy as np
 import shapely
-from shared_data import shared_data_dir
 
 from pipeline.crosscheck import CrosscheckParams, RecordsMapping, crosscheck, read_records
 from pipeline.crosscheck.coverage import coverage_from_raster
 from pipeline.crosscheck.matching import overlaps, translate_each
 from pipeline.crosscheck.records import RecordSet
+from pipeline.datasets import default_data_dir
 
 CRS = "EPSG:32633"
 
@@ -479,7 +479,9 @@ def main(argv: list[str] | None = None) -> int:
     pp.add_argument("--workers", type=int, default=1)
     pp.add_argument("-v", "--verbose", action="store_true", help="print every error")
     rd = sub.add_parser("realdata")
-    rd.add_argument("--data", type=Path, default=shared_data_dir())
+    rd.add_argument(
+        "--data", type=Path, default=default_data_dir(Path(__file__).resolve().parents[1])
+    )
     args = ap.parse_args(argv)
     if args.mode == "speed":
         speed(args.n, args.repeat, args.variants.split(","))

@@ -28,8 +28,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shared_data import shared_data_dir  # noqa: E402
-
 PCTS = (50, 70, 90)
 
 
@@ -338,6 +336,8 @@ def delft(args: argparse.Namespace) -> None:
 
 
 def main() -> None:
+    from pipeline.datasets import default_data_dir
+
     if len(sys.argv) > 1 and sys.argv[1] == "_one":
         _one(sys.argv[2:])
         return
@@ -362,7 +362,7 @@ def main() -> None:
     s.add_argument("--work")
     for name in ("alexandria", "delft"):
         s = sub.add_parser(name)
-        s.add_argument("data", nargs="?", default=str(shared_data_dir()))
+        s.add_argument("data", nargs="?", default=str(default_data_dir(ROOT)))
         s.add_argument("--gsd", type=float, default=0.5)
         s.add_argument("--erosion-m", type=float, default=None, help="default: HeightsParams'")
     a = ap.parse_args()

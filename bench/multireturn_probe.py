@@ -1,6 +1,6 @@
 """Probe: does the multi-return share separate roofs from tree crowns on real lidar?
 
-Usage: python bench/multireturn_probe.py [DATA_DIR]   (default: see bench/shared_data.py)
+Usage: python bench/multireturn_probe.py [DATA_DIR]   (default ../shared/data)
 
 Montpellier (IGN LiDAR HD, EPSG:2154): the six test tiles rasterised on the 0.5 m working
 grid with cell edges on 0.25 + k * 0.5 m (cells centred on multiples of 0.5 m, as the ingest
@@ -31,8 +31,8 @@ import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 from rasterio.windows import Window
 from scipy import ndimage
-from shared_data import shared_data_dir
 
+from pipeline.datasets import default_data_dir
 from pipeline.grid import WorkingGrid
 from pipeline.pointcloud import PointCloudParams, rasterise_records, scan_point_clouds
 from pipeline.pointcloud.binning import window_points
@@ -285,7 +285,7 @@ def site_grids(root: Path, gsd_m: float = 0.5) -> dict[str, Any]:
 
 
 def main(argv: list[str]) -> int:
-    root = shared_data_dir(argv[1] if len(argv) > 1 else None)
+    root = Path(argv[1]) if len(argv) > 1 else default_data_dir(Path(__file__).resolve().parents[1])
     sites = site_grids(root)
     mtp_files, grid, (r0, c0) = sites["montpellier"]
     mtp = _rasterise(mtp_files, grid)

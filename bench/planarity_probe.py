@@ -1,6 +1,6 @@
 """Probe: does a point-level plane-fit residual separate roofs from tree crowns on real lidar?
 
-Usage: python bench/planarity_probe.py [DATA_DIR]   (default: see bench/shared_data.py)
+Usage: python bench/planarity_probe.py [DATA_DIR]   (default ../shared/data)
 
 Analysis (its ``resid`` layer at k = 3 became the ingest's ``plane_residual`` layer). Same
 sites, grids, rasteriser, tall-cell and label definitions as ``bench/multireturn_probe.py``
@@ -57,8 +57,8 @@ import numpy as np
 from multireturn_probe import DELFT_CRS, _pcts, site_grids, site_labels, windowed_median
 from rasterio.windows import Window
 from scipy import ndimage
-from shared_data import shared_data_dir
 
+from pipeline.datasets import default_data_dir
 from pipeline.grid import WorkingGrid
 from pipeline.pointcloud import PointCloudParams, rasterise_records, scan_point_clouds
 from pipeline.pointcloud.binning import window_points
@@ -208,7 +208,7 @@ def _report(
 
 
 def main(argv: list[str]) -> int:
-    root = shared_data_dir(argv[1] if len(argv) > 1 else None)
+    root = Path(argv[1]) if len(argv) > 1 else default_data_dir(Path(__file__).resolve().parents[1])
     sites = site_grids(root, GSD_M)
     mtp_files, grid, (r0, c0) = sites["montpellier"]
     mtp = _rasterise("montpellier_6tiles", mtp_files, grid)

@@ -1,7 +1,7 @@
 """Point-cloud rasterising benchmark: throughput on the Delft AHN3 files, peak RSS vs size.
 
 Usage:
-    python bench/pointcloud.py [DATA_DIR]            # default: bench/shared_data.py
+    python bench/pointcloud.py [DATA_DIR]            # default ../shared/data
     python bench/pointcloud.py --run OUT.json FILE... # one measured run (used internally)
 
 Each run (in a fresh subprocess, so peak RSS is its own) scans, bins into 100 m tiles with the
@@ -21,8 +21,8 @@ from pathlib import Path
 
 import laspy
 import numpy as np
-from shared_data import shared_data_dir
 
+from pipeline.datasets import default_data_dir
 from pipeline.grid import WorkingGrid, make_tiles
 from pipeline.pointcloud import PointCloudParams, bin_points, rasterise_window, scan_point_clouds
 
@@ -95,7 +95,7 @@ def main(argv: list[str]) -> int:
     if len(argv) > 2 and argv[1] == "--run":
         measured_run(argv[3:], argv[2])
         return 0
-    root = shared_data_dir(argv[1] if len(argv) > 1 else None)
+    root = Path(argv[1]) if len(argv) > 1 else default_data_dir(Path(__file__).resolve().parents[1])
     files = sorted((root / "delft").glob("*.laz"))
     base = _run_subprocess([str(f) for f in files])
     print("delft 1x:", json.dumps(base))

@@ -1,20 +1,20 @@
 """Accuracy of point-cloud rasters against real references (Montpellier IGN, Delft BGT).
 
-Usage: python bench/pointcloud_accuracy.py [DATA_DIR]   (default: see bench/shared_data.py)
+Usage: python bench/pointcloud_accuracy.py [DATA_DIR]   (default ../shared/data)
 Prints the numbers of docs/pointcloud.md; exits 1 when a target of issue 3 is missed.
 """
 
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
-from shared_data import shared_data_dir
-
+from pipeline.datasets import default_data_dir
 from pipeline.pointcloud.accuracy import delft_accuracy, montpellier_accuracy
 
 
 def main(argv: list[str]) -> int:
-    root = shared_data_dir(argv[1] if len(argv) > 1 else None)
+    root = Path(argv[1]) if len(argv) > 1 else default_data_dir(Path(__file__).resolve().parents[1])
     ok = True
     for name, result in montpellier_accuracy(root / "montpellier").items():
         print(f"montpellier {name}: {result}")

@@ -27,8 +27,8 @@ import numpy as np
 import rasterio
 import shapely
 from rasterio.features import rasterize
-from shared_data import shared_data_dir
 
+from pipeline.datasets import default_data_dir
 from pipeline.evaluation import evaluate, footprints_from_class_raster, object_errors
 from pipeline.sample import generate_sample
 from pipeline.segmentation import SegmentParams, load_model
@@ -261,7 +261,9 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=Path("/tmp/twin-bench-segment/test"))
     ap.add_argument("--mtp", type=Path, default=Path("/tmp/mtp"))
     ap.add_argument("--delft", type=Path, default=Path("/tmp/delft"))
-    ap.add_argument("--shared", type=Path, default=shared_data_dir())
+    ap.add_argument(
+        "--shared", type=Path, default=default_data_dir(Path(__file__).resolve().parents[1])
+    )
     a = ap.parse_args()
     {"synthetic": synthetic, "real": real, "ndvi": ndvi}[a.what](a)
 

@@ -131,10 +131,13 @@ DATASETS: dict[str, SharedDataset] = {
 }
 
 
-def default_data_dir() -> Path:
-    """``$TWIN_SHARED_DATA``, else ``../shared/data`` from the current folder."""
+def default_data_dir(beside: Path | None = None) -> Path:
+    """``$TWIN_SHARED_DATA``, else ``shared/data`` beside the folder ``beside`` (default: the
+    current folder, i.e. ``../shared/data``). The tests and benchmarks pass the checkout."""
     env = os.environ.get("TWIN_SHARED_DATA")
-    return Path(env) if env else Path("..") / "shared" / "data"
+    if env:
+        return Path(env)
+    return (Path("..") if beside is None else beside.parent) / "shared" / "data"
 
 
 def _located(folder: Path, pattern: str, *, field: str) -> str:

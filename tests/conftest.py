@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
+from pipeline.datasets import default_data_dir
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
-
-
-def shared_data_dir() -> Path:
-    """``$TWIN_SHARED_DATA`` or ``../shared/data`` beside the checkout."""
-    env = os.environ.get("TWIN_SHARED_DATA")
-    return Path(env) if env else REPO_ROOT.parent / "shared" / "data"
 
 
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The real test data folder; skips the test with a clear message when it is absent."""
-    path = shared_data_dir()
+    path = default_data_dir(REPO_ROOT)
     if not path.is_dir():
         pytest.skip(f"real data not found at {path} (set TWIN_SHARED_DATA to its folder)")
     return path

@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.cli import main
 from pipeline.config import load_workflow
-from pipeline.datasets import DATASETS, write_dataset_workflow
+from pipeline.datasets import DATASETS, default_data_dir, write_dataset_workflow
 from pipeline.errors import UserInputError
 
 
@@ -58,6 +58,17 @@ def test_a_glob_matching_nothing_is_named(tmp_path: Path) -> None:
         laz.unlink()
     with pytest.raises(UserInputError, match=r"no file matches.*inputs\.point_clouds"):
         write_dataset_workflow("montpellier", data, tmp_path / "m.yaml")
+
+
+def test_default_data_dir_beside_a_folder_or_from_the_environment(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("TWIN_SHARED_DATA", raising=False)
+    checkout = tmp_path / "main"
+    assert default_data_dir(checkout) == tmp_path / "shared" / "data"  # tests and benches
+    assert default_data_dir() == Path("..") / "shared" / "data"  # the CLI, from the cwd
+    monkeypatch.setenv("TWIN_SHARED_DATA", str(tmp_path / "elsewhere"))
+    assert default_data_dir(checkout) == default_data_dir() == tmp_path / "elsewhere"
 
 
 def test_cli_writes_and_exits_2_on_bad_input(
