@@ -6,10 +6,10 @@ Usage: python bench/remerge_probe.py [--seeds 1902,1903,2000,2001,2002,2003,2004
 
 Runs the segmentation (bundled RGB + nDSM model, ``fusion="fused"``, the reference tile loop
 ``segment_arrays``) on 400 m samples of the segmentation's validation seeds (never test seeds)
-and wraps ``cleanup.merge_same_material``: for every touching pair of parts it is given, the
+and wraps ``remerge.merge_same_material``: for every touching pair of parts it is given, the
 pair's truth (the majority truth building under each part, rasterised on the model grid), whether
 the re-merge joined it, both parts' roof form (``roof_forms``: 1 pitched, 0 flat), the distance
-of their sunlit chromaticities (``_sunlit_chroma``, what the re-merge thresholds at
+of their sunlit chromaticities (``sunlit_chroma``, what the re-merge thresholds at
 ``merge_chroma_max``) and the sunlit brightness ratio ``|ln(b90_a / b90_b)|`` (90th percentile of
 r + g + b per part). Tiles overlap, so a pair seen by two windows counts twice.
 
@@ -31,10 +31,12 @@ import numpy as np
 from affine import Affine
 from rasterio.features import rasterize
 
-import pipeline.segmentation.cleanup as cleanup
+import pipeline.segmentation.remerge as remerge
 import pipeline.segmentation.tiles as tiles
 from pipeline.sample import generate_sample
 from pipeline.segmentation import SegmentParams, load_model
+from pipeline.segmentation.colour import sunlit_chroma
+from pipeline.segmentation.labels import label_quantile, touching_pairs
 from pipeline.segmentation.train.data import read_survey
 
 _WINDOW: dict[str, Any] = {}  # the window being segmented: transform, shape, truth, seed
@@ -71,14 +73,14 @@ def _merge_same_material(
         joined.append(pairs)
         return _MERGE_PAIRS(lab, pairs)
 
-    cleanup.merge_pairs = merge_pairs
+    remerge.merge_pairs = merge_pairs
     try:
         out = _MERGE_SAME_MATERIAL(labels, rgb, chroma_max, *args)
     finally:
-        cleanup.merge_pairs = _MERGE_PAIRS
+        remerge.merge_pairs = _MERGE_PAIRS
     if not joined:
         return out
-    pairs = cleanup.touching_pairs(labels)
+    pairs = touching_pairs(labels)
     rows, cols = _WINDOW["shape"]
     model_t = _WINDOW["transform"] * Affine.scale(cols / labels.shape[1], rows / labels.shape[0])
     truth = _WINDOW["truth"]
@@ -91,8 +93,8 @@ def _merge_same_material(
     n = int(labels.max()) + 1
     owner = _majority(labels, truth_id, n)
     bright = np.nan_to_num(np.asarray(rgb, np.float32), nan=0.0).sum(0)
-    b90 = cleanup._label_quantile(labels, bright, 0.9, fill=0.0, n=n)
-    chroma = cleanup._sunlit_chroma(labels, rgb, units)
+    b90 = label_quantile(labels, bright, 0.9, fill=0.0, n=n)
+    chroma = sunlit_chroma(labels, rgb, units)
     merged = {tuple(sorted(p)) for p in np.asarray(joined[0]).tolist()}
     for a, b in pairs.tolist():
         _PAIRS.append(
@@ -109,8 +111,8 @@ def _merge_same_material(
 
 
 _SEGMENT_WINDOW = tiles.segment_window
-_MERGE_SAME_MATERIAL = cleanup.merge_same_material
-_MERGE_PAIRS = cleanup.merge_pairs
+_MERGE_SAME_MATERIAL = remerge.merge_same_material
+_MERGE_PAIRS = remerge.merge_pairs
 
 
 def summarise(pairs: list[dict[str, Any]]) -> dict[str, Any]:
@@ -146,7 +148,7 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="write every pair here")
     a = ap.parse_args()
     tiles.segment_window = _segment_window
-    cleanup.merge_same_material = _merge_same_material
+    remerge.merge_same_material = _merge_same_material
     card, session = load_model("building-rgbn-unet8")
     params = SegmentParams(fusion="fused")
     for seed in (int(s) for s in a.seeds.split(",")):

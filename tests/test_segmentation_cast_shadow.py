@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.segmentation.cleanup import (
-    _sunlit_chroma,
-    merge_building_parts,
-    roof_forms,
-    shadow_tint,
-)
+from pipeline.segmentation.colour import shadow_tint, sunlit_chroma
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.remerge import merge_building_parts
+from pipeline.segmentation.roofs import roof_forms
 
 GSD = 0.25
 ROOF = np.array([150.0, 140.0, 120.0], np.float32)  # one material for every part
@@ -60,7 +57,7 @@ def test_the_tint_is_estimated_from_the_survey() -> None:
     assert np.allclose(tint, expect, atol=0.01)
     assert b90[2] < 0.45 * b90[1]
     # without a correction the shadowed level is another "material"
-    f = _sunlit_chroma(labels, rgb)
+    f = sunlit_chroma(labels, rgb)
     assert np.linalg.norm(f[1] - f[2]) > SegmentParams().merge_chroma_max
 
 

@@ -4,18 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.segmentation.cleanup import (
-    chroma_edges,
-    drop_nonplanar,
-    label_instances,
-    merge_building_parts,
-    merge_same_material,
-    roof_forms,
-    split_on_colour_edges,
-    touching_pairs,
-)
+from pipeline.segmentation.cleanup import drop_nonplanar
+from pipeline.segmentation.colour import chroma_edges, split_on_colour_edges
 from pipeline.segmentation.fusion import model_grid_gates
+from pipeline.segmentation.instances import label_instances
+from pipeline.segmentation.labels import touching_pairs
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.remerge import merge_building_parts, merge_same_material
+from pipeline.segmentation.roofs import roof_forms
 
 GSD = 0.25
 

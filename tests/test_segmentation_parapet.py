@@ -6,14 +6,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from pipeline.segmentation.cleanup import (
-    label_instances,
-    merge_building_parts,
-    parapet_rims,
-    part_interior,
-    roof_forms,
-)
+from pipeline.segmentation.instances import label_instances
+from pipeline.segmentation.labels import part_interior
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.remerge import merge_building_parts
+from pipeline.segmentation.roofs import parapet_rims, roof_forms
 
 NATIVE = 0.1  # working grid, m
 GSD = 0.25  # model grid, m

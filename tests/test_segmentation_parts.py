@@ -19,10 +19,11 @@ from pipeline.segmentation.channels import (
     layers_from_rasters,
     slope_deg,
 )
-from pipeline.segmentation.cleanup import clean_mask, label_instances
+from pipeline.segmentation.cleanup import clean_mask
 from pipeline.segmentation.fusion import height_gate, vegetation_gate
 from pipeline.segmentation.ids import building_ids
 from pipeline.segmentation.infer import hann_weight, predict, window_starts
+from pipeline.segmentation.instances import label_instances
 from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.resample import to_model_grid, to_window_grid
 from pipeline.segmentation.vectorise import (

@@ -5,14 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.segmentation.cleanup import (
-    edge_steps,
-    label_instances,
-    merge_building_parts,
-    merge_same_material,
-    touching_pairs,
-)
+from pipeline.segmentation.instances import label_instances
+from pipeline.segmentation.labels import touching_pairs
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.remerge import merge_building_parts, merge_same_material
+from pipeline.segmentation.roofs import edge_steps
 
 GSD = 0.25  # model grid, m
 SHAPE = (56, 104)  # model pixels: 14 m x 26 m

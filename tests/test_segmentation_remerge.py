@@ -4,17 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.segmentation.cleanup import (
-    _sunlit_chroma,
-    boundary_edges,
-    merge_building_parts,
-    merge_same_material,
-    merge_wrapped,
-    ridge_pairs,
-    roof_forms,
-    touching_pairs,
-)
+from pipeline.segmentation.colour import sunlit_chroma
+from pipeline.segmentation.labels import boundary_edges, touching_pairs
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.remerge import merge_building_parts, merge_same_material, merge_wrapped
+from pipeline.segmentation.roofs import ridge_pairs, roof_forms
 
 GSD = 0.25
 GREEN = np.array([95.0, 140.0, 100.0], np.float32)
@@ -56,7 +50,7 @@ def _rgb(layers: dict[str, np.ndarray]) -> np.ndarray:
 
 def test_a_rooftop_unit_does_not_change_the_roof_material() -> None:
     labels, layers = _two_levels(unit=True)
-    f = _sunlit_chroma(labels, _rgb(layers))
+    f = sunlit_chroma(labels, _rgb(layers))
     assert np.abs(f[1] - GREEN / GREEN.sum()).max() < 0.004
     # the unit's white is a minority of the part: the same material as the unit-free level
     assert np.linalg.norm(f[2] - f[1]) < SegmentParams().merge_chroma_max

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipeline.segmentation.cleanup import label_instances, merge_building_parts, roof_forms
+from pipeline.segmentation.instances import label_instances
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.remerge import merge_building_parts
+from pipeline.segmentation.roofs import roof_forms
 
 GSD = 0.25
 GREY = (120.0, 118.0, 112.0)  # one roof material for every part

@@ -36,17 +36,13 @@ from pipeline.segmentation.channels import (
     window_layers,
 )
 from pipeline.segmentation.channels import build_channels as _build
-from pipeline.segmentation.cleanup import (
-    clean_mask,
-    drop_nonplanar,
-    label_instances,
-    merge_building_parts,
-    split_step,
-)
+from pipeline.segmentation.cleanup import clean_mask, drop_nonplanar
 from pipeline.segmentation.fusion import height_gate, model_grid_gates
 from pipeline.segmentation.ids import building_ids
 from pipeline.segmentation.infer import LARGE_WINDOW_PX, normalise, predict
+from pipeline.segmentation.instances import label_instances, split_step
 from pipeline.segmentation.params import SegmentParams
+from pipeline.segmentation.remerge import merge_building_parts
 from pipeline.segmentation.resample import to_model_grid, to_window_grid
 from pipeline.segmentation.seams import in_core
 from pipeline.segmentation.session import load_model, open_model
