@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -20,7 +21,7 @@ from pipeline.heights.ground import erode_labels, ring_labels
 from pipeline.heights.params import HeightsParams
 from pipeline.heights.parts import roof_parts
 from pipeline.heights.quality import flag, height_uncertainty_m
-from pipeline.heights.roof import classify_roof, fit_planes
+from pipeline.heights.roof import RoofShape, classify_roof, fit_planes
 from pipeline.heights.zonal import ZonalStats, group_pixels, rasterize_labels, zonal_stats
 
 #: Output columns, in order (see ``BuildingHeights`` in ``models.py``).
@@ -125,7 +126,6 @@ def measure_buildings(
     ):
         raise ValueError("transform must be north-up with square pixels")
     gsd = float(transform.a)
-    pixel_area = gsd * gsd
     shape = dsm.shape
     dsm = _as_nan(dsm, nodata)
     dtm = _as_nan(dtm, nodata)
@@ -138,12 +138,6 @@ def measure_buildings(
         exclude = rasterize_labels(other, transform, shape) > 0
     erosion_px = params.roof_erosion_px(gsd)
     eroded = erode_labels(labels, erosion_px)
-    # Planes always skip the outermost pixel ring (walls and blur confuse RANSAC), even where
-    # the percentiles keep it (coarse grids).
-    plane_px = max(1, erosion_px)
-    eroded_planes = eroded if plane_px == erosion_px else erode_labels(labels, plane_px)
-    band_px = max(1, int(round(0.5 / gsd)))
-    core = erode_labels(labels, plane_px + band_px)
     rings = ring_labels(
         labels, gsd_m=gsd, inner_m=params.ground_ring_inner_m, outer_m=params.ground_ring_outer_m,
         exclude=exclude,
@@ -163,11 +157,7 @@ def measure_buildings(
         # Counts stay the DSM's (coverage, uncertainty); the elevations come from the points.
         roof = ZonalStats(roof.count, roof.total, picked.minimum, picked.maximum, picked.mean,
                           picked.percentiles)  # fmt: skip
-    ring = zonal_stats(rings, dtm, n, percentiles=(params.ground_percentile, 50.0))
-    under = zonal_stats(labels, dtm, n, percentiles=(params.ground_percentile, 50.0))
-    with np.errstate(invalid="ignore"):
-        # Low percentile: cars, trees and unlisted sheds in the ring only raise DSM - DTM.
-        offset = zonal_stats(rings, dsm - dtm, n, percentiles=(10.0,)).percentiles[10.0]
+    ground = _ground(labels, rings, dsm, dtm, n, params, ground_interpolated)
 
     # valid_fraction over the whole footprint, also the part outside the window.
     left, top = transform.c, transform.f
@@ -177,35 +167,9 @@ def measure_buildings(
         in_window = np.where(area > 0, shapely.area(shapely.intersection(geoms, box)) / area, 0.0)
         valid_fraction = np.where(full.total > 0, full.count / full.total, 0.0) * in_window
 
-    use_ring = ring.count >= params.min_ground_pixels
-    pg = float(params.ground_percentile)
-    ground_z = np.where(use_ring, ring.percentiles[pg], under.percentiles[pg])
-    ground_min = np.where(use_ring, ring.minimum, under.minimum)
-    ground_max = np.where(use_ring, ring.maximum, under.maximum)
-    ground_count = np.where(use_ring, ring.count, under.count)
-    # Robust scatter of the ring's DTM: median absolute deviation from the ring median.
-    ring_med = np.concatenate([[np.nan], ring.percentiles[50.0]])[rings]
-    with np.errstate(invalid="ignore"):
-        ground_mad = zonal_stats(rings, np.abs(dtm - ring_med), n).percentiles[50.0]
-    del ring_med
-    ground_mad = np.where(use_ring, ground_mad, np.nan)
-    interp = np.full(n, np.nan)
-    if ground_interpolated is not None:
-        gi = np.asarray(ground_interpolated, dtype=np.float32)
-        ok = np.isfinite(dtm)
-        f_ring = zonal_stats(rings, gi, n, valid=ok).mean
-        f_under = zonal_stats(labels, gi, n, valid=ok).mean
-        interp = np.where(use_ring, f_ring, f_under)
-
     spread = roof.percentiles[90.0] - roof.percentiles[50.0]
-    height = roof.percentiles[hp] - ground_z
-    order, start, count = group_pixels(labels, n, valid=np.isfinite(dsm))
-    flat_dsm = dsm.ravel()
-    eroded_flat = eroded_planes.ravel() > 0
-    core_flat = core.ravel() > 0
-    cols_all = order % shape[1]
-    rows_all = order // shape[1]
-
+    height = roof.percentiles[hp] - ground.z
+    pixels = _RoofPixels.of(labels, n, eroded, erosion_px, dsm, gsd)
     types: list[str | None] = [None] * n
     planes_out: list[list[dict[str, float]] | None] = [None] * n
     parts_out: list[list[dict[str, object]] | None] = [None] * n
@@ -220,91 +184,40 @@ def measure_buildings(
             fl.append(flag("outside_raster"))
             height[i] = np.nan
             continue
-        vf = valid_fraction[i]
-        if vf < params.min_valid_fraction or roof.count[i] < params.min_roof_pixels:
-            fl.append(flag("low_coverage", f"valid_fraction {vf:.2f}, {roof.count[i]} roof cells"))
+        points_count = None if roof_points is None or from_points[i] else roof_points.count[i]
+        if not _quality(
+            fl, float(height[i]), float(valid_fraction[i]), int(roof.count[i]), bool(small[i]),
+            points_count, ground, i, params,
+        ):  # fmt: skip
             height[i] = np.nan
             continue
-        if vf < params.truncated_below_fraction:
-            fl.append(flag("truncated_by_nodata", f"valid_fraction {vf:.2f}"))
-        if small[i]:
-            fl.append(flag("small_footprint"))
-        if roof_points is not None and not from_points[i]:
-            fl.append(flag("roof_from_dsm", f"{roof_points.count[i]} roof points"))
-        if not use_ring[i]:
-            if not np.isfinite(ground_z[i]):
-                fl.append(flag("no_ground"))
-                height[i] = np.nan
-                continue
-            fl.append(flag("ground_from_footprint", f"{ring.count[i]} ring cells"))
-        if np.isfinite(interp[i]) and interp[i] > 0.5:
-            fl.append(flag("ground_mostly_interpolated", f"{interp[i]:.0%} of ground cells"))
-        if np.isfinite(offset[i]) and abs(offset[i]) > params.max_ground_offset_m:
-            fl.append(
-                flag("ground_offset", f"10th percentile of DSM-DTM in the ring {offset[i]:+.2f} m")
-            )
-        if height[i] < params.min_height_m:
-            fl.append(flag("negative_height", f"{height[i]:.2f} m"))
-            height[i] = np.nan
-            continue
-        if height[i] < params.low_height_m:
-            fl.append(flag("low_height", f"{height[i]:.2f} m"))
-
-        # Roof planes on the eroded roof (all cells for tiny footprints).
-        sl = slice(start[i], start[i] + count[i])
-        idx = order[sl]
-        sel = eroded_flat[idx]
-        if small[i] or sel.sum() < params.min_roof_pixels:
-            sel = np.ones(len(idx), bool)
-        rr, cc = rows_all[sl][sel], cols_all[sl][sel]
-        z = flat_dsm[idx[sel]].astype(np.float64)
-        outline_z = flat_dsm[idx[sel & ~core_flat[idx]]].astype(np.float64)
-        x = transform.c + (cc + 0.5) * gsd
-        y = transform.f - (rr + 0.5) * gsd
-        step = max(1, int(np.ceil(len(z) / params.max_plane_points)))
-        z0 = float(np.median(z))
-        pts = np.column_stack([x - x.mean(), y - y.mean(), z - z0])[::step]
-        planes = fit_planes(
-            pts, pixel_area_m2=pixel_area * step, params=params, seed=_seed(ids[i], params.seed)
-        )
-        rs = classify_roof(planes, len(pts), outline_z, z, params=params, z_offset=z0)
-        types[i] = rs.roof_type
-        planes_out[i] = [
-            {
-                "slope_deg": round(p.slope_deg, 2),
-                "azimuth_deg": round(p.azimuth_deg, 1)
-                if p.slope_deg >= params.flat_slope_deg
-                else None,
-                "area_m2": round(p.area_m2, 2),
-                "roof_z": round(p.z_median + z0, 3),
-            }
-            for p in planes
-        ]
+        shape_i = _roof_shape(pixels, i, bool(small[i]), transform, ids[i], params)
+        rs = shape_i.roof
+        types[i], planes_out[i] = rs.roof_type, shape_i.planes
         if rs.inlier_fraction < params.vegetation_inlier_fraction:
             fl.append(
                 flag("possible_vegetation", f"{rs.inlier_fraction:.0%} of roof cells on planes")
             )
-        eave[i] = rs.eave_z - ground_z[i]
-        ridge[i] = rs.ridge_z - ground_z[i]
+        eave[i] = rs.eave_z - ground.z[i]
+        ridge[i] = rs.ridge_z - ground.z[i]
         if rs.roof_type == "multi-level" and len(rs.levels) > 1:
-            r0, c0 = int(rows_all[sl].min()), int(cols_all[sl].min())
-            r1, c1 = int(rows_all[sl].max()) + 1, int(cols_all[sl].max()) + 1
+            r0, r1, c0, c1 = pixels.box(i)
             parts_out[i] = roof_parts(
                 labels[r0:r1, c0:c1] == i + 1, dsm[r0:r1, c0:c1], rs.levels,
                 min_area_m2=rs.level_min_area_m2,
                 transform=transform * Affine.translation(c0, r0), footprint=geoms[i],
-                ground_z=float(ground_z[i]), params=params,
+                ground_z=float(ground.z[i]), params=params,
             )  # fmt: skip
 
     measured = np.isfinite(height)
     unc = height_uncertainty_m(
-        height_spread=spread, roof_count=roof.count, ground_mad_m=ground_mad,
-        ground_count=ground_count, ground_range_m=ground_max - ground_min,
-        interpolated_fraction=interp, valid_fraction=valid_fraction,
-        from_footprint=~use_ring, params=params,
+        height_spread=spread, roof_count=roof.count, ground_mad_m=ground.mad,
+        ground_count=ground.count, ground_range_m=ground.maximum - ground.minimum,
+        interpolated_fraction=ground.interpolated, valid_fraction=valid_fraction,
+        from_footprint=~ground.from_ring, params=params,
     )  # fmt: skip
     m = np.where(measured, 1.0, np.nan)
-    has_ground = np.isfinite(ground_z) & np.array(
+    has_ground = np.isfinite(ground.z) & np.array(
         [not _null(f) or _only(f, "negative_height") for f in flags], dtype=bool
     )
     g = np.where(has_ground, 1.0, np.nan)
@@ -313,9 +226,9 @@ def measure_buildings(
     table = pd.DataFrame(
         {
             "id": list(ids),
-            "ground_z": ground_z * g,
-            "ground_z_min": ground_min * g,
-            "ground_z_max": ground_max * g,
+            "ground_z": ground.z * g,
+            "ground_z_min": ground.minimum * g,
+            "ground_z_max": ground.maximum * g,
             "roof_z_p50": roof.percentiles[50.0] * r,
             "roof_z_p70": roof.percentiles[70.0] * r,
             "roof_z_p90": roof.percentiles[90.0] * r,
@@ -328,16 +241,207 @@ def measure_buildings(
             "roof_planes": planes_out,
             "roof_parts": parts_out,
             "valid_fraction": valid_fraction,
-            "ground_interpolated_fraction": interp * g,
+            "ground_interpolated_fraction": ground.interpolated * g,
             "height_spread": spread * r,
             "height_uncertainty_m": unc * m,
             "roof_pixel_count": roof.count,
-            "ground_pixel_count": ground_count,
+            "ground_pixel_count": ground.count,
             "flags": flags,
         },
         columns=list(COLUMNS),
     )
     return table
+
+
+@dataclass(frozen=True)
+class _Ground:
+    """Per footprint: the ground level (m, the DTM's datum) from the DTM in its ring, or
+    under it where the ring has fewer than ``min_ground_pixels`` cells."""
+
+    z: np.ndarray  # the ``ground_percentile`` of the DTM
+    minimum: np.ndarray
+    maximum: np.ndarray
+    count: np.ndarray  # DTM cells used
+    mad: np.ndarray  # median absolute deviation of the ring's DTM (NaN without a ring)
+    interpolated: np.ndarray  # share of interpolated DTM cells used (NaN: not known)
+    from_ring: np.ndarray  # bool
+    ring_count: np.ndarray
+    offset: np.ndarray  # 10th percentile of DSM - DTM in the ring
+
+
+def _ground(
+    labels: np.ndarray,
+    rings: np.ndarray,
+    dsm: np.ndarray,
+    dtm: np.ndarray,
+    n: int,
+    params: HeightsParams,
+    ground_interpolated: np.ndarray | None,
+) -> _Ground:
+    pg = float(params.ground_percentile)
+    ring = zonal_stats(rings, dtm, n, percentiles=(pg, 50.0))
+    under = zonal_stats(labels, dtm, n, percentiles=(pg, 50.0))
+    with np.errstate(invalid="ignore"):
+        # Low percentile: cars, trees and unlisted sheds in the ring only raise DSM - DTM.
+        offset = zonal_stats(rings, dsm - dtm, n, percentiles=(10.0,)).percentiles[10.0]
+    use_ring = ring.count >= params.min_ground_pixels
+    # Robust scatter of the ring's DTM: median absolute deviation from the ring median.
+    ring_med = np.concatenate([[np.nan], ring.percentiles[50.0]])[rings]
+    with np.errstate(invalid="ignore"):
+        mad = zonal_stats(rings, np.abs(dtm - ring_med), n).percentiles[50.0]
+    del ring_med
+    interp = np.full(n, np.nan)
+    if ground_interpolated is not None:
+        gi = np.asarray(ground_interpolated, dtype=np.float32)
+        ok = np.isfinite(dtm)
+        f_ring = zonal_stats(rings, gi, n, valid=ok).mean
+        f_under = zonal_stats(labels, gi, n, valid=ok).mean
+        interp = np.where(use_ring, f_ring, f_under)
+    return _Ground(
+        z=np.where(use_ring, ring.percentiles[pg], under.percentiles[pg]),
+        minimum=np.where(use_ring, ring.minimum, under.minimum),
+        maximum=np.where(use_ring, ring.maximum, under.maximum),
+        count=np.where(use_ring, ring.count, under.count),
+        mad=np.where(use_ring, mad, np.nan),
+        interpolated=interp,
+        from_ring=use_ring,
+        ring_count=ring.count,
+        offset=offset,
+    )
+
+
+def _quality(
+    fl: list[dict[str, str]],
+    height: float,
+    valid_fraction: float,
+    roof_count: int,
+    small: bool,
+    points_count: int | None,
+    ground: _Ground,
+    i: int,
+    params: HeightsParams,
+) -> bool:
+    """Append footprint ``i``'s quality flags to ``fl``; False when it cannot be measured
+    (too little coverage, no ground, a height below ``min_height_m``). ``points_count``: its
+    roof points where the cloud had too few of them (the roof then comes from the DSM)."""
+    if valid_fraction < params.min_valid_fraction or roof_count < params.min_roof_pixels:
+        fl.append(
+            flag("low_coverage", f"valid_fraction {valid_fraction:.2f}, {roof_count} roof cells")
+        )
+        return False
+    if valid_fraction < params.truncated_below_fraction:
+        fl.append(flag("truncated_by_nodata", f"valid_fraction {valid_fraction:.2f}"))
+    if small:
+        fl.append(flag("small_footprint"))
+    if points_count is not None:
+        fl.append(flag("roof_from_dsm", f"{points_count} roof points"))
+    if not ground.from_ring[i]:
+        if not np.isfinite(ground.z[i]):
+            fl.append(flag("no_ground"))
+            return False
+        fl.append(flag("ground_from_footprint", f"{ground.ring_count[i]} ring cells"))
+    interp, offset = ground.interpolated[i], ground.offset[i]
+    if np.isfinite(interp) and interp > 0.5:
+        fl.append(flag("ground_mostly_interpolated", f"{interp:.0%} of ground cells"))
+    if np.isfinite(offset) and abs(offset) > params.max_ground_offset_m:
+        fl.append(flag("ground_offset", f"10th percentile of DSM-DTM in the ring {offset:+.2f} m"))
+    if height < params.min_height_m:
+        fl.append(flag("negative_height", f"{height:.2f} m"))
+        return False
+    if height < params.low_height_m:
+        fl.append(flag("low_height", f"{height:.2f} m"))
+    return True
+
+
+@dataclass(frozen=True)
+class _RoofPixels:
+    """The valid DSM cells of every footprint, grouped by footprint (one sort), with the
+    masks the roof-plane fit reads."""
+
+    order: np.ndarray  # flat cell indices, grouped by label
+    start: np.ndarray
+    count: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    z: np.ndarray  # the DSM, flat
+    eroded: np.ndarray  # flat bool: inside the plane fit's erosion
+    core: np.ndarray  # flat bool: 0.5 m further in (outside it: the roof's outline band)
+
+    @classmethod
+    def of(
+        cls,
+        labels: np.ndarray,
+        n: int,
+        eroded: np.ndarray,
+        erosion_px: int,
+        dsm: np.ndarray,
+        gsd: float,
+    ) -> _RoofPixels:
+        # Planes always skip the outermost pixel ring (walls and blur confuse RANSAC), even
+        # where the percentiles keep it (coarse grids).
+        plane_px = max(1, erosion_px)
+        eroded_planes = eroded if plane_px == erosion_px else erode_labels(labels, plane_px)
+        band_px = max(1, int(round(0.5 / gsd)))
+        core = erode_labels(labels, plane_px + band_px)
+        order, start, count = group_pixels(labels, n, valid=np.isfinite(dsm))
+        return cls(
+            order, start, count, order // labels.shape[1], order % labels.shape[1], dsm.ravel(),
+            eroded_planes.ravel() > 0, core.ravel() > 0,
+        )  # fmt: skip
+
+    def box(self, i: int) -> tuple[int, int, int, int]:
+        """Rows and columns ``(r0, r1, c0, c1)`` (end exclusive) of footprint ``i``'s cells."""
+        sl = slice(self.start[i], self.start[i] + self.count[i])
+        rows, cols = self.rows[sl], self.cols[sl]
+        return int(rows.min()), int(rows.max()) + 1, int(cols.min()), int(cols.max()) + 1
+
+
+@dataclass(frozen=True)
+class _Shape:
+    roof: RoofShape
+    planes: list[dict[str, float]]  # the ``roof_planes`` column's records
+
+
+def _roof_shape(
+    pixels: _RoofPixels,
+    i: int,
+    small: bool,
+    transform: Affine,
+    building_id: str,
+    params: HeightsParams,
+) -> _Shape:
+    """Roof planes (RANSAC) and roof type of footprint ``i``, on its eroded roof (all its
+    cells for tiny footprints); plane points in metres around their centroid."""
+    gsd = float(transform.a)
+    sl = slice(pixels.start[i], pixels.start[i] + pixels.count[i])
+    idx = pixels.order[sl]
+    sel = pixels.eroded[idx]
+    if small or sel.sum() < params.min_roof_pixels:
+        sel = np.ones(len(idx), bool)
+    rr, cc = pixels.rows[sl][sel], pixels.cols[sl][sel]
+    z = pixels.z[idx[sel]].astype(np.float64)
+    outline_z = pixels.z[idx[sel & ~pixels.core[idx]]].astype(np.float64)
+    x = transform.c + (cc + 0.5) * gsd
+    y = transform.f - (rr + 0.5) * gsd
+    step = max(1, int(np.ceil(len(z) / params.max_plane_points)))
+    z0 = float(np.median(z))
+    pts = np.column_stack([x - x.mean(), y - y.mean(), z - z0])[::step]
+    planes = fit_planes(
+        pts, pixel_area_m2=gsd * gsd * step, params=params, seed=_seed(building_id, params.seed)
+    )
+    roof = classify_roof(planes, len(pts), outline_z, z, params=params, z_offset=z0)
+    records = [
+        {
+            "slope_deg": round(p.slope_deg, 2),
+            "azimuth_deg": (
+                round(p.azimuth_deg, 1) if p.slope_deg >= params.flat_slope_deg else None
+            ),
+            "area_m2": round(p.area_m2, 2),
+            "roof_z": round(p.z_median + z0, 3),
+        }
+        for p in planes
+    ]
+    return _Shape(roof, records)
 
 
 _NO_ROOF = {"not_polygonal", "outside_raster", "low_coverage"}
