@@ -232,171 +232,213 @@ def _relocate(r: ExportResult, old: Path, new: Path) -> ExportResult:
     return r
 
 
-def _write(
-    frame: pd.DataFrame,
-    geoms: np.ndarray,
+@dataclass
+class _Buildings:
+    """Per building (row of the frame): its repaired footprint and prism heights, the tile it
+    falls in, and what the export decided (flags, LoD, meshed)."""
+
+    frame: pd.DataFrame
+    parts: list[list[Polygon]]  # the footprint's polygons >= min_area_m2
+    footprint: np.ndarray  # shapely (Multi)Polygon or None (skipped)
+    repaired: np.ndarray
+    skipped: np.ndarray
+    ground: np.ndarray  # ground_z, m (input datum)
+    height: np.ndarray  # m above ground
+    has_height: np.ndarray
+    tile_of: np.ndarray  # tile id or None
+    flags: list[list[dict[str, str]]]
+    lod: np.ndarray = field(init=False)
+    meshed: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.lod = np.full(len(self.frame), None, dtype=object)
+        self.meshed = np.zeros(len(self.frame), dtype=bool)
+
+    @property
+    def roof(self) -> np.ndarray:
+        return self.ground + self.height
+
+    @classmethod
+    def prepare(
+        cls, frame: pd.DataFrame, geoms: np.ndarray, params: ExportParams, scheme: TileScheme
+    ) -> _Buildings:
+        n = len(frame)
+        flags = [
+            attrs.upstream_flags(v) for v in frame.get("flags", pd.Series([None] * n)).tolist()
+        ]
+        parts, repaired, skipped = repair_footprints(geoms, params.min_area_m2)
+        for i in np.flatnonzero(repaired):
+            _flag(flags, int(i), "geometry_repaired", "invalid footprint repaired (make_valid)")
+        for i in np.flatnonzero(skipped):
+            _flag(
+                flags,
+                int(i),
+                "geometry_skipped",
+                f"no polygon of at least {params.min_area_m2} m2; not meshed, geometry null",
+            )
+        footprint = np.array(
+            [shapely.MultiPolygon(p) if len(p) > 1 else (p[0] if p else None) for p in parts],
+            dtype=object,
+        )
+        ground = attrs.column(frame, "ground_z")
+        height = attrs.column(frame, "height")
+        has_height = np.isfinite(ground) & np.isfinite(height) & (height > 0)
+        for i in np.flatnonzero(~has_height & ~skipped):
+            _flag(flags, int(i), "no_height", "ground_z or height missing; footprint only")
+        tile_of = np.full(n, None, dtype=object)
+        if (~skipped).any():
+            tile_of[~skipped] = scheme.assign(footprint[~skipped])
+        return cls(
+            frame, parts, footprint, repaired, skipped, ground, height, has_height, tile_of, flags
+        )
+
+    def tile_ids(self) -> list[str]:
+        """The occupied tiles, by column then row."""
+        ids = {t for t in self.tile_of if t is not None}
+        return sorted(ids, key=lambda s: tuple(map(int, s.split("_"))))
+
+
+@dataclass
+class _TileOut:
+    entry: TileEntry
+    members: np.ndarray  # rows of the buildings in the tile
+    content: TileContent | None = None  # the tileset's content (None: no mesh)
+    glb: Path | None = None
+    mesh_failed: int = 0  # buildings with a height that produced no mesh
+
+
+def _write_tile(
+    b: _Buildings,
+    tid: str,
     twin: Path,
     crs: str,
     heights: HeightModel,
     params: ExportParams,
-    extent: SurveyExtent | None,
-) -> ExportResult:
-    n = len(frame)
-    flags = [attrs.upstream_flags(v) for v in frame.get("flags", pd.Series([None] * n)).tolist()]
-    parts, repaired, skipped = repair_footprints(geoms, params.min_area_m2)
-    for i in np.flatnonzero(repaired):
-        _flag(flags, int(i), "geometry_repaired", "invalid footprint repaired (make_valid)")
-    for i in np.flatnonzero(skipped):
+    scheme: TileScheme,
+) -> _TileOut:
+    """Mesh the tile's buildings with a height into ``tiles/{tid}.glb`` (ENU frame at the
+    tile's footprints, property table of its buildings); its index entry."""
+    members = np.flatnonzero(b.tile_of == tid)
+    col, row = map(int, tid.split("_"))
+    entry = TileEntry(
+        id=tid,
+        column=col,
+        row=row,
+        bounds_working=scheme.bounds(col, row),
+        bounds_wgs84=None,
+        origin=None,
+        glb=None,
+        geojson=None,
+        building_count=len(members),
+        mesh_count=0,
+    )
+    out = _TileOut(entry, members)
+    mesh_members = members[b.has_height[members]]
+    if not len(mesh_members):
+        return out
+    n = len(b.frame)
+    roof_parts = b.frame["roof_parts"].tolist() if "roof_parts" in b.frame.columns else [None] * n
+    roof = b.roof
+    blocks: list[Block] = []
+    for k, i in enumerate(mesh_members):
+        block, b.lod[i] = _blocks_of(
+            int(i), b.parts[i], b.ground[i], roof[i], attrs.parts(roof_parts[i]), params, b.flags, k
+        )
+        blocks.extend(block)
+    frame_t = _tile_frame(b.footprint[mesh_members], b.ground[mesh_members], crs, heights)
+    mesh, failed = build_mesh(blocks, crs, heights, frame_t)
+    for k in {blocks[j].feature for j in failed}:
         _flag(
-            flags,
-            int(i),
-            "geometry_skipped",
-            f"no polygon of at least {params.min_area_m2} m2; not meshed, geometry null",
+            b.flags,
+            int(mesh_members[k]),
+            "mesh_failed",
+            "a footprint part could not be triangulated; part left out",
         )
-    footprint = np.array(
-        [shapely.MultiPolygon(p) if len(p) > 1 else (p[0] if p else None) for p in parts],
-        dtype=object,
+    present = np.unique(mesh.feature_ids)
+    b.meshed[mesh_members[present]] = True
+    b.lod[mesh_members[np.setdiff1d(np.arange(len(mesh_members)), present)]] = None
+    out.mesh_failed = len(mesh_members) - len(present)
+    if mesh.empty:
+        return out
+    # Feature ids = rows of the property table: renumber densely over meshed ones.
+    mesh.feature_ids = np.searchsorted(present, mesh.feature_ids)
+    rows = mesh_members[present]
+    table = attrs.table(
+        rows,
+        b.frame,
+        b.ground,
+        b.height,
+        roof,
+        attrs.text(b.frame, "roof_type"),
+        b.lod,
+        attrs.text(b.frame, "match"),
+        attrs.text(b.frame, "record_id"),
+        b.flags,
     )
-    ground = attrs.column(frame, "ground_z")
-    height = attrs.column(frame, "height")
-    roof = ground + height
-    has_height = np.isfinite(ground) & np.isfinite(height) & (height > 0)
-    for i in np.flatnonzero(~has_height & ~skipped):
-        _flag(flags, int(i), "no_height", "ground_z or height missing; footprint only")
-
-    scheme = TileScheme(params.tile_size_m, params.tile_origin)
-    tile_of = np.full(n, None, dtype=object)
-    placed = ~skipped
-    if placed.any():
-        tile_of[placed] = scheme.assign(footprint[placed])
-
-    roof_parts_col = frame["roof_parts"].tolist() if "roof_parts" in frame.columns else [None] * n
-    lod = np.full(n, None, dtype=object)
-    meshed = np.zeros(n, dtype=bool)
-    roof_type, match, record = (
-        attrs.text(frame, "roof_type"),
-        attrs.text(frame, "match"),
-        attrs.text(frame, "record_id"),
+    extras = {"working_crs": _crs_label(crs), "heights_in_ecef": heights.in_ecef}
+    data = glb_bytes(mesh, table, frame_t, tile_id=tid, extras=extras)
+    out.glb = twin / "tiles" / f"{tid}.glb"
+    write_bytes_atomic(out.glb, data)
+    pos32 = mesh.positions.astype(np.float32)
+    # Bounds of what the GLB really holds (float32, through the y-up round trip).
+    out.content = TileContent(
+        tid, f"tiles/{tid}.glb", frame_t, pos32.min(0).astype(float), pos32.max(0).astype(float),
+        len(rows),
+    )  # fmt: skip
+    entry.origin = LocalOrigin(
+        longitude=frame_t.lon, latitude=frame_t.lat, height=frame_t.h, transform=frame_t.transform()
     )
-    (twin / "tiles").mkdir(parents=True, exist_ok=True)
-    contents: list[TileContent] = []
-    entries: list[TileEntry] = []
-    glbs: list[Path] = []
-    tile_geojsons: list[Path] = []
-    pending_geojson: list[tuple[str, np.ndarray]] = []
-    mesh_failed = 0
-    tile_ids = sorted(
-        {t for t in tile_of if t is not None}, key=lambda s: tuple(map(int, s.split("_")))
-    )
-    for tid in tile_ids:
-        members = np.flatnonzero(tile_of == tid)
-        col, row = map(int, tid.split("_"))
-        mesh_members = members[has_height[members]]
-        content, origin, glb_ref = None, None, None
-        if len(mesh_members):
-            blocks: list[Block] = []
-            for k, i in enumerate(mesh_members):
-                b, level = _blocks_of(
-                    int(i),
-                    parts[i],
-                    ground[i],
-                    roof[i],
-                    attrs.parts(roof_parts_col[i]),
-                    params,
-                    flags,
-                    k,
-                )
-                blocks.extend(b)
-                lod[i] = level
-            frame_t = _tile_frame(footprint[mesh_members], ground[mesh_members], crs, heights)
-            mesh, failed = build_mesh(blocks, crs, heights, frame_t)
-            for k in {blocks[j].feature for j in failed}:
-                _flag(
-                    flags,
-                    int(mesh_members[k]),
-                    "mesh_failed",
-                    "a footprint part could not be triangulated; part left out",
-                )
-            present = np.unique(mesh.feature_ids)
-            meshed[mesh_members[present]] = True
-            lod[mesh_members[np.setdiff1d(np.arange(len(mesh_members)), present)]] = None
-            mesh_failed += len(mesh_members) - len(present)
-            if not mesh.empty:
-                # Feature ids = rows of the property table: renumber densely over meshed ones.
-                mesh.feature_ids = np.searchsorted(present, mesh.feature_ids)
-                rows = mesh_members[present]
-                table = attrs.table(
-                    rows, frame, ground, height, roof, roof_type, lod, match, record, flags
-                )
-                data = glb_bytes(
-                    mesh,
-                    table,
-                    frame_t,
-                    tile_id=tid,
-                    extras={"working_crs": _crs_label(crs), "heights_in_ecef": heights.in_ecef},
-                )
-                path = twin / "tiles" / f"{tid}.glb"
-                write_bytes_atomic(path, data)
-                glbs.append(path)
-                glb_ref = attrs.fileref(twin, path, data)
-                pos32 = mesh.positions.astype(np.float32)
-                # Bounds of what the GLB really holds (float32, through the y-up round trip).
-                content = TileContent(
-                    tid,
-                    f"tiles/{tid}.glb",
-                    frame_t,
-                    pos32.min(0).astype(float),
-                    pos32.max(0).astype(float),
-                    len(rows),
-                )
-                contents.append(content)
-                origin = LocalOrigin(
-                    longitude=frame_t.lon,
-                    latitude=frame_t.lat,
-                    height=frame_t.h,
-                    transform=frame_t.transform(),
-                )
-        pending_geojson.append((tid, members))
-        entries.append(
-            TileEntry(
-                id=tid,
-                column=col,
-                row=row,
-                bounds_working=scheme.bounds(col, row),
-                bounds_wgs84=None,
-                origin=origin,
-                glb=glb_ref,
-                geojson=None,
-                building_count=len(members),
-                mesh_count=content.building_count if content else 0,
-            )
-        )
+    entry.glb = attrs.fileref(twin, out.glb, data)
+    entry.mesh_count = len(rows)
+    return out
 
-    # GeoJSON after meshing: flags and lod are final.
-    frame = frame.copy()
-    frame["flags"] = flags
-    frame["tile"] = list(tile_of)
-    frame["lod"] = list(lod)
+
+def _write_geojson(
+    b: _Buildings, tiles: list[_TileOut], twin: Path, crs: str, params: ExportParams
+) -> tuple[Path, bytes, list[Path], np.ndarray]:
+    """``buildings.geojson`` (and ``tiles/{id}.geojson`` when asked) after meshing, when
+    flags and LoD are final; each tile entry's lon/lat bounds. Returns the file, its bytes,
+    the per-tile files and the footprints in lon/lat (degrees)."""
+    frame = b.frame.copy()
+    frame["flags"] = b.flags
+    frame["tile"] = list(b.tile_of)
+    frame["lod"] = list(b.lod)
     for name in ("ground_z", "height"):
         if name not in frame.columns:
             frame[name] = np.nan
     columns = ["id"] + [c for c in frame.columns if c != "id"]
-    lonlat = gj.to_lonlat(footprint, crs, params.coordinate_decimals)
+    lonlat = gj.to_lonlat(b.footprint, crs, params.coordinate_decimals)
     feats = gj.features(frame, lonlat, columns, params.attribute_decimals)
-    for entry, (tid, members) in zip(entries, pending_geojson, strict=True):
+    tile_geojsons: list[Path] = []
+    for t in tiles:
+        tid, members = t.entry.id, t.members
         valid = [g for g in lonlat[members] if g is not None]
         if valid:
-            entry.bounds_wgs84 = tuple(float(v) for v in shapely.total_bounds(np.asarray(valid)))
+            t.entry.bounds_wgs84 = tuple(float(v) for v in shapely.total_bounds(np.asarray(valid)))
         if params.per_tile_geojson:
             data = gj.collection_bytes([feats[i] for i in members], lonlat[members], f"tile {tid}")
             path = twin / "tiles" / f"{tid}.geojson"
             write_bytes_atomic(path, data)
             tile_geojsons.append(path)
-            entry.geojson = attrs.fileref(twin, path, data)
+            t.entry.geojson = attrs.fileref(twin, path, data)
     all_path = twin / "buildings.geojson"
     all_data = gj.collection_bytes(feats, lonlat, "buildings")
     write_bytes_atomic(all_path, all_data)
+    return all_path, all_data, tile_geojsons, lonlat
 
+
+def _write_tileset(
+    b: _Buildings,
+    contents: list[TileContent],
+    lonlat: np.ndarray,
+    twin: Path,
+    crs: str,
+    heights: HeightModel,
+    params: ExportParams,
+    extent: SurveyExtent | None,
+) -> tuple[Path, bytes]:
+    """``tileset.json`` over the tiles' contents; without any mesh, a root region spanning
+    the footprints (else the survey)."""
     twin_props = {
         "twin_version": params.twin_version,
         "working_crs": _crs_label(crs),
@@ -408,7 +450,7 @@ def _write(
     if not contents:
         valid = [g for g in lonlat if g is not None]
         lonlat_bounds = tuple(shapely.total_bounds(np.asarray(valid))) if valid else None
-        fallback = _fallback_llh(lonlat_bounds, ground[placed], crs, heights, extent)
+        fallback = _fallback_llh(lonlat_bounds, b.ground[~b.skipped], crs, heights, extent)
     root_ge = params.root_geometric_error_m
     tileset = build_tileset(
         contents,
@@ -417,19 +459,39 @@ def _write(
         tileset_version=params.twin_version,
         fallback_llh=fallback,
     )
-    ts_path = twin / "tileset.json"
-    ts_data = (json.dumps(tileset, indent=1, allow_nan=False) + "\n").encode()
-    write_bytes_atomic(ts_path, ts_data)
+    path = twin / "tileset.json"
+    data = (json.dumps(tileset, indent=1, allow_nan=False) + "\n").encode()
+    write_bytes_atomic(path, data)
+    return path, data
 
+
+def _write(
+    frame: pd.DataFrame,
+    geoms: np.ndarray,
+    twin: Path,
+    crs: str,
+    heights: HeightModel,
+    params: ExportParams,
+    extent: SurveyExtent | None,
+) -> ExportResult:
+    """Every file of the twin, ``index.json`` last (it names and checksums the others)."""
+    scheme = TileScheme(params.tile_size_m, params.tile_origin)
+    b = _Buildings.prepare(frame, geoms, params, scheme)
+    (twin / "tiles").mkdir(parents=True, exist_ok=True)
+    tiles = [_write_tile(b, tid, twin, crs, heights, params, scheme) for tid in b.tile_ids()]
+    all_path, all_data, tile_geojsons, lonlat = _write_geojson(b, tiles, twin, crs, params)
+    contents = [t.content for t in tiles if t.content is not None]
+    ts_path, ts_data = _write_tileset(b, contents, lonlat, twin, crs, heights, params, extent)
+    glbs = [t.glb for t in tiles if t.glb is not None]
     counts = Counts(
-        buildings=n,
-        meshed=int(meshed.sum()),
-        lod13=int(np.sum(lod == "1.3")),
-        without_height=int(np.sum(~has_height & ~skipped)),
-        geometry_repaired=int(repaired.sum()),
-        geometry_skipped=int(skipped.sum()),
-        mesh_failed=mesh_failed,
-        tiles=len(entries),
+        buildings=len(frame),
+        meshed=int(b.meshed.sum()),
+        lod13=int(np.sum(b.lod == "1.3")),
+        without_height=int(np.sum(~b.has_height & ~b.skipped)),
+        geometry_repaired=int(b.repaired.sum()),
+        geometry_skipped=int(b.skipped.sum()),
+        mesh_failed=sum(t.mesh_failed for t in tiles),
+        tiles=len(tiles),
         glbs=len(glbs),
     )
     gpath = heights.geoid_path
@@ -449,7 +511,7 @@ def _write(
         buildings_geojson=attrs.fileref(twin, all_path, all_data),
         tileset=attrs.fileref(twin, ts_path, ts_data),
         counts=counts,
-        tiles=entries,
+        tiles=[t.entry for t in tiles],
     )
     idx_path = twin / "index.json"
     write_bytes_atomic(idx_path, (index.model_dump_json(indent=2) + "\n").encode())
