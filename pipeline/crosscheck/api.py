@@ -162,46 +162,158 @@ def crosscheck(
     """
     params = params or CrosscheckParams()
     warnings: list[str] = []
-    crs, det_ids, det_geoms, det_height, (det_low, det_high) = _detection_arrays(
-        detections, warnings
-    )
+    crs, det_ids, det_geoms, det_height, det_levels = _detection_arrays(detections, warnings)
     summary = records.summary if isinstance(records, RecordSet) else None
-    rec_frame = records.frame if isinstance(records, RecordSet) else records
     if isinstance(records, RecordSet):
         warnings.extend(records.notes)
-    if rec_frame.crs is None or CRS.from_user_input(rec_frame.crs) != crs:
-        if rec_frame.crs is None:
-            raise CRSError("records have no CRS", field="records.crs")
-        rec_frame = rec_frame.to_crs(crs)
-    rec_frame = rec_frame.reset_index(drop=True)
-    rec_ids = rec_frame["record_id"].astype(str).to_numpy()
-    rec_geoms = np.asarray(rec_frame.geometry.to_numpy(), dtype=object)
-    rec_height = _column(rec_frame, "record_height")
-    levels = _column(rec_frame, "levels")
-    if "height_source" in rec_frame.columns:
-        from_levels = (rec_frame["height_source"].astype("string") == "levels").fillna(False)
-        from_levels = from_levels.to_numpy(bool)
-    else:
-        from_levels = np.zeros(len(rec_frame), bool)
+    rec = _Records.of(records.frame if isinstance(records, RecordSet) else records, crs)
 
     cov_poly, cov_label = _coverage_polygon(coverage, crs, params)
-    _check_overlap(rec_geoms, det_geoms, cov_poly, params, warnings, summary)
+    _check_overlap(rec.geoms, det_geoms, cov_poly, params, warnings, summary)
 
-    drift = estimate_drift(det_geoms, rec_geoms, params)
+    drift = estimate_drift(det_geoms, rec.geoms, params)
     shift = np.array(drift.shift_m) if (params.apply_drift and drift.estimate.estimated) else 0.0
-    rec_work = shapely.transform(rec_geoms, lambda xy: xy - shift)
+    rec_work = shapely.transform(rec.geoms, lambda xy: xy - shift)
     ov = overlaps(det_geoms, rec_work)
     covered = covered_ratio(rec_work, cov_poly)
     cls = classify(det_geoms, rec_work, ov, covered, params)
+    cls, h = _height_agreement(cls, det_geoms, det_height, det_levels, rec, rec_work, ndsm, params)
 
-    # --- heights ----------------------------------------------------------------------
-    n_det, n_rec = len(det_geoms), len(rec_geoms)
-    rec_tol = height_tolerance(rec_height, levels, from_levels, params)
+    n_det, n_rec = len(det_geoms), len(rec.geoms)
+    dp, rp = cls.det_partner, cls.rec_partner
+    buildings = detections.copy()
+    buildings["match"] = cls.det_class.astype(str)
+    buildings["record_id"] = pd.array(_take(rec.ids, dp, None), dtype="string")
+    buildings["record_ids"] = _joined(cls.link_det, rec.ids[cls.link_rec], n_det)
+    buildings["iou"] = cls.det_iou
+    buildings["record_height"] = h.det_record_height
+    buildings["height_delta"] = h.det_delta
+    buildings["height_mismatch"] = h.det_mismatch
+    buildings["offset_e"] = cls.det_offset_e
+    buildings["offset_n"] = cls.det_offset_n
+
+    out_records = rec.frame.copy()
+    out_records["status"] = cls.rec_class.astype(str)
+    out_records["detection_id"] = pd.array(_take(det_ids, rp, None), dtype="string")
+    out_records["detection_ids"] = _joined(cls.link_rec, det_ids[cls.link_det], n_rec)
+    out_records["iou"] = cls.rec_iou
+    out_records["measured_height"] = h.measured
+    out_records["height_delta"] = h.rec_delta
+    out_records["height_mismatch"] = h.rec_mismatch
+    out_records["offset_e"] = cls.rec_offset_e
+    out_records["offset_n"] = cls.rec_offset_n
+    out_records["covered_ratio"] = covered
+
+    paired = rp >= 0
+    known = np.isfinite(h.rec_delta)
+    heights = HeightSummary(
+        compared=int(known.sum()),
+        mismatched=int(h.rec_mismatch.sum()),
+        median_delta_m=_median(h.rec_delta[known]),
+        median_abs_delta_m=_median(np.abs(h.rec_delta[known])),
+        no_record_height=int((paired & ~np.isfinite(rec.height)).sum()),
+        no_measured_height=int((paired & ~np.isfinite(h.measured)).sum()),
+    )
+    det_lists = {c: sorted(det_ids[cls.det_class == c].tolist()) for c in DETECTION_CLASSES}
+    rec_lists = {c: sorted(rec.ids[cls.rec_class == c].tolist()) for c in RECORD_CLASSES}
+    report = CrosscheckReport(
+        working_crs=crs.to_string(),
+        detections=n_det,
+        records_total=n_rec,
+        detection_counts=DetectionCounts(**{c: len(v) for c, v in det_lists.items()}),
+        record_counts=RecordCounts(**{c: len(v) for c, v in rec_lists.items()}),
+        drift=drift.estimate,
+        heights=heights,
+        ids=ClassIds(
+            detections=det_lists,
+            records=rec_lists,
+            height_mismatch_detections=sorted(det_ids[h.det_mismatch].tolist()),
+            height_mismatch_records=sorted(rec.ids[h.rec_mismatch].tolist()),
+        ),
+        records_input=summary,
+        coverage=cov_label,
+        params=params,
+        mapping=mapping,
+        warnings=warnings,
+    )
+    return CrosscheckResult(
+        buildings=buildings,
+        records=out_records,
+        report=report,
+        unrecorded=_unrecorded(cls, det_ids, det_geoms, crs),
+    )
+
+
+@dataclass(frozen=True)
+class _Records:
+    """The records in the working CRS, as arrays (index = row of ``frame``)."""
+
+    frame: gpd.GeoDataFrame
+    ids: np.ndarray  # str
+    geoms: np.ndarray  # shapely
+    height: np.ndarray  # m, NaN = none
+    levels: np.ndarray  # storeys, NaN = none
+    from_levels: np.ndarray  # bool: the height is storeys x storey height
+
+    @classmethod
+    def of(cls, frame: gpd.GeoDataFrame, crs: CRS) -> _Records:
+        if frame.crs is None:
+            raise CRSError("records have no CRS", field="records.crs")
+        if CRS.from_user_input(frame.crs) != crs:
+            frame = frame.to_crs(crs)
+        frame = frame.reset_index(drop=True)
+        if "height_source" in frame.columns:
+            from_levels = (frame["height_source"].astype("string") == "levels").fillna(False)
+            from_levels = from_levels.to_numpy(bool)
+        else:
+            from_levels = np.zeros(len(frame), bool)
+        return cls(
+            frame,
+            frame["record_id"].astype(str).to_numpy(),
+            np.asarray(frame.geometry.to_numpy(), dtype=object),
+            _column(frame, "record_height"),
+            _column(frame, "levels"),
+            from_levels,
+        )
+
+
+@dataclass(frozen=True)
+class _Heights:
+    """Height agreement on both sides (m; NaN = not compared)."""
+
+    det_record_height: np.ndarray  # the record height a detection is compared with
+    det_delta: np.ndarray
+    det_mismatch: np.ndarray
+    measured: np.ndarray  # per record, the survey's reading
+    rec_delta: np.ndarray
+    rec_mismatch: np.ndarray
+
+
+def _height_agreement(
+    cls: Classification,
+    det_geoms: np.ndarray,
+    det_height: np.ndarray,
+    det_levels: tuple[np.ndarray, np.ndarray],
+    rec: _Records,
+    rec_work: np.ndarray,
+    ndsm: str | Path | None,
+    params: CrosscheckParams,
+) -> tuple[Classification, _Heights]:
+    """Each detection against its record(s) and each record against its detection(s).
+
+    ``det_levels``: per detection the roof levels below and above its LoD1.2 height that
+    :func:`level_range` supports (m). With ``ndsm``, records are also read in their own
+    share of their detections; merged records that the register keeps apart become
+    ``matched`` in the returned classification."""
+    det_low, det_high = det_levels
+    n_det, n_rec = len(det_geoms), len(rec.geoms)
+    rec_height = rec.height
+    rec_tol = height_tolerance(rec_height, rec.levels, rec.from_levels, params)
     part_h = confirmed = None
     if ndsm is not None:
         part_h = _record_part_heights(cls, det_geoms, rec_work, ndsm, params)
         group = cls.rec_class[cls.link_rec] == "merged"
-        storeys = np.where(from_levels, levels, np.nan)
+        storeys = np.where(rec.from_levels, rec.levels, np.nan)
         confirmed = separate_records(
             cls.link_det[group], cls.link_rec[group], rec_height, rec_tol, storeys
         )
@@ -255,68 +367,7 @@ def crosscheck(
         measured = _part_measured(measured, rec_height, cls.rec_class, part_h, own_part=own_part)
     rec_delta, rec_mismatch = compare_heights(measured, rec_height, rec_tol)
 
-    # --- outputs ----------------------------------------------------------------------
-    buildings = detections.copy()
-    buildings["match"] = cls.det_class.astype(str)
-    buildings["record_id"] = pd.array(_take(rec_ids, dp, None), dtype="string")
-    buildings["record_ids"] = _joined(cls.link_det, rec_ids[cls.link_rec], n_det)
-    buildings["iou"] = cls.det_iou
-    buildings["record_height"] = det_rec_h
-    buildings["height_delta"] = det_delta
-    buildings["height_mismatch"] = det_mismatch
-    buildings["offset_e"] = cls.det_offset_e
-    buildings["offset_n"] = cls.det_offset_n
-
-    out_records = rec_frame.copy()
-    out_records["status"] = cls.rec_class.astype(str)
-    out_records["detection_id"] = pd.array(_take(det_ids, rp, None), dtype="string")
-    out_records["detection_ids"] = _joined(cls.link_rec, det_ids[cls.link_det], n_rec)
-    out_records["iou"] = cls.rec_iou
-    out_records["measured_height"] = measured
-    out_records["height_delta"] = rec_delta
-    out_records["height_mismatch"] = rec_mismatch
-    out_records["offset_e"] = cls.rec_offset_e
-    out_records["offset_n"] = cls.rec_offset_n
-    out_records["covered_ratio"] = covered
-
-    paired = rp >= 0
-    known = np.isfinite(rec_delta)
-    heights = HeightSummary(
-        compared=int(known.sum()),
-        mismatched=int(rec_mismatch.sum()),
-        median_delta_m=_median(rec_delta[known]),
-        median_abs_delta_m=_median(np.abs(rec_delta[known])),
-        no_record_height=int((paired & ~np.isfinite(rec_height)).sum()),
-        no_measured_height=int((paired & ~np.isfinite(measured)).sum()),
-    )
-    det_lists = {c: sorted(det_ids[cls.det_class == c].tolist()) for c in DETECTION_CLASSES}
-    rec_lists = {c: sorted(rec_ids[cls.rec_class == c].tolist()) for c in RECORD_CLASSES}
-    report = CrosscheckReport(
-        working_crs=crs.to_string(),
-        detections=n_det,
-        records_total=n_rec,
-        detection_counts=DetectionCounts(**{c: len(v) for c, v in det_lists.items()}),
-        record_counts=RecordCounts(**{c: len(v) for c, v in rec_lists.items()}),
-        drift=drift.estimate,
-        heights=heights,
-        ids=ClassIds(
-            detections=det_lists,
-            records=rec_lists,
-            height_mismatch_detections=sorted(det_ids[det_mismatch].tolist()),
-            height_mismatch_records=sorted(rec_ids[rec_mismatch].tolist()),
-        ),
-        records_input=summary,
-        coverage=cov_label,
-        params=params,
-        mapping=mapping,
-        warnings=warnings,
-    )
-    return CrosscheckResult(
-        buildings=buildings,
-        records=out_records,
-        report=report,
-        unrecorded=_unrecorded(cls, det_ids, det_geoms, crs),
-    )
+    return cls, _Heights(det_rec_h, det_delta, det_mismatch, measured, rec_delta, rec_mismatch)
 
 
 def _unrecorded(
