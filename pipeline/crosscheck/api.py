@@ -181,28 +181,29 @@ def crosscheck(
 
     n_det, n_rec = len(det_geoms), len(rec.geoms)
     dp, rp = cls.det_partner, cls.rec_partner
-    buildings = detections.copy()
-    buildings["match"] = cls.det_class.astype(str)
-    buildings["record_id"] = pd.array(_take(rec.ids, dp, None), dtype="string")
-    buildings["record_ids"] = _joined(cls.link_det, rec.ids[cls.link_rec], n_det)
-    buildings["iou"] = cls.det_iou
-    buildings["record_height"] = h.det_record_height
-    buildings["height_delta"] = h.det_delta
-    buildings["height_mismatch"] = h.det_mismatch
-    buildings["offset_e"] = cls.det_offset_e
-    buildings["offset_n"] = cls.det_offset_n
-
-    out_records = rec.frame.copy()
-    out_records["status"] = cls.rec_class.astype(str)
-    out_records["detection_id"] = pd.array(_take(det_ids, rp, None), dtype="string")
-    out_records["detection_ids"] = _joined(cls.link_rec, det_ids[cls.link_det], n_rec)
-    out_records["iou"] = cls.rec_iou
-    out_records["measured_height"] = h.measured
-    out_records["height_delta"] = h.rec_delta
-    out_records["height_mismatch"] = h.rec_mismatch
-    out_records["offset_e"] = cls.rec_offset_e
-    out_records["offset_n"] = cls.rec_offset_n
-    out_records["covered_ratio"] = covered
+    buildings = detections.assign(
+        match=cls.det_class.astype(str),
+        record_id=pd.array(_take(rec.ids, dp, None), dtype="string"),
+        record_ids=_joined(cls.link_det, rec.ids[cls.link_rec], n_det),
+        iou=cls.det_iou,
+        record_height=h.det_record_height,
+        height_delta=h.det_delta,
+        height_mismatch=h.det_mismatch,
+        offset_e=cls.det_offset_e,
+        offset_n=cls.det_offset_n,
+    )
+    out_records = rec.frame.assign(
+        status=cls.rec_class.astype(str),
+        detection_id=pd.array(_take(det_ids, rp, None), dtype="string"),
+        detection_ids=_joined(cls.link_rec, det_ids[cls.link_det], n_rec),
+        iou=cls.rec_iou,
+        measured_height=h.measured,
+        height_delta=h.rec_delta,
+        height_mismatch=h.rec_mismatch,
+        offset_e=cls.rec_offset_e,
+        offset_n=cls.rec_offset_n,
+        covered_ratio=covered,
+    )
 
     paired = rp >= 0
     known = np.isfinite(h.rec_delta)
