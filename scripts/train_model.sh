@@ -7,10 +7,11 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
 CACHE=${TWIN_TRAIN_CACHE:-/tmp/twin-train-cache}
-"$PY" -m pipeline.segmentation.train --name building-rgbn-unet8 --version 1.1.0 \
+# 1.2.0: 16 epochs of 640 patches (4x the training of 1.1.0; docs/segmentation.md, "Bundled models")
+"$PY" -m pipeline.segmentation.train --name building-rgbn-unet8 --version 1.2.0 \
   --channels red,green,blue,ndsm --gsd-m 0.25 --width 8 \
   --train-seeds 1000-1039 --val-seeds 1900-1901 --extent-m 200 \
-  --epochs 8 --patches 320 --patch-px 192 --batch 8 --lr 3e-3 --edge-weight 2 --wall-weight 8 --seed 0 --cache "$CACHE"
+  --epochs 16 --patches 640 --patch-px 192 --batch 8 --lr 3e-3 --edge-weight 2 --wall-weight 8 --seed 0 --cache "$CACHE"
 # static int8 (QDQ) variant, calibrated on training seeds only
 "$PY" -m pipeline.segmentation.train.quantise building-rgbn-unet8 \
   pipeline/models/building-rgbn-unet8-int8.onnx --seeds 1000-1003 --cache "$CACHE"

@@ -214,7 +214,7 @@ def test_montpellier_workflow_meets_the_pixel_iou_target(montpellier: dict) -> N
     segment = next(s for s in m["manifest"].stages if s.name == "segment")
     # the run summary says which cues the survey's layers switched on
     assert segment.summary["layer_gates"] == "ndvi, split-pulse, planar-roof"
-    assert (m["gdf"].source == "building-rgbn-unet8/1.1.0").all()  # imagery: RGB + nDSM
+    assert (m["gdf"].source == "building-rgbn-unet8/1.2.0").all()  # imagery: RGB + nDSM
     rep = evaluate(m["gdf"], m["truth"], truth_mask=m["truth_mask"], valid=m["valid"])
     assert rep.pixel.iou >= 0.85, rep.pixel  # issue target
     assert rep.large.n >= 1 and rep.large.detected == rep.large.n, rep.large  # issue target

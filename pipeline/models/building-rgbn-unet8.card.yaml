@@ -1,5 +1,5 @@
 name: building-rgbn-unet8
-version: 1.1.0
+version: 1.2.0
 kind: onnx
 description: U-Net (width 8) building segmentation from red, green, blue, ndsm.
 channels:
@@ -75,15 +75,14 @@ provenance:
   - 1900
   - 1901
   torch_seed: 0
-  epochs: 8
-  patches_per_epoch: 320
+  epochs: 16
+  patches_per_epoch: 640
   validation_metrics:
-    pixel_iou: 0.9552
+    pixel_iou: 0.9657
   script: python -m pipeline.segmentation.train --name building-rgbn-unet8 --version
-    1.1.0 --channels red,green,blue,ndsm --gsd-m 0.25 --width 8 --train-seeds 1000-1039
-    --val-seeds 1900-1901 --extent-m 200 --epochs 8 --patches 320 --patch-px 192 --batch
-    8 --lr 3e-3 --edge-weight 2 --wall-weight 8 --seed 0 --cache /tmp/twin-train-cache
-   
+    1.2.0 --channels red,green,blue,ndsm --gsd-m 0.25 --width 8 --train-seeds 1000-1039
+    --val-seeds 1900-1901 --extent-m 200 --epochs 16 --patches 640 --patch-px 192
+    --batch 8 --lr 3e-3 --edge-weight 2 --wall-weight 8 --seed 0 --cache /tmp/twin-train-cache
   patch_px: 192
   batch: 8
   lr: 0.003
@@ -91,13 +90,21 @@ provenance:
   wall_weight: 8.0
   width: 8
   torch_version: 2.13.0+cpu
-  train_wall_s: 432
+  train_wall_s: 269
   val_pixel_iou_per_epoch:
-  - 0.1203
-  - 0.8586
-  - 0.9214
-  - 0.9421
-  - 0.96
-  - 0.9548
-  - 0.9569
-  - 0.9552
+  - 0.1263
+  - 0.8477
+  - 0.9486
+  - 0.9505
+  - 0.9606
+  - 0.9596
+  - 0.9626
+  - 0.962
+  - 0.9646
+  - 0.954
+  - 0.9648
+  - 0.9656
+  - 0.9649
+  - 0.965
+  - 0.9656
+  - 0.9657
