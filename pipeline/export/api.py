@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -89,6 +90,7 @@ def _flag(flags: list[list[dict[str, str]]], i: int, code: str, reason: str) -> 
     flags[i].append({"code": code, "reason": reason})
 
 
+@functools.lru_cache(maxsize=8)  # once per export, not once per tile
 def _crs_label(crs: str) -> str:
     c = pyproj.CRS.from_user_input(crs)
     auth = c.to_authority(min_confidence=90)
@@ -244,7 +246,12 @@ class _Buildings:
     skipped: np.ndarray
     ground: np.ndarray  # ground_z, m (input datum)
     height: np.ndarray  # m above ground
+    roof: np.ndarray  # ground + height, m (the prisms' top)
     has_height: np.ndarray
+    roof_parts: list[Any]  # the heights stage's roof_parts per building (None: none)
+    roof_type: np.ndarray
+    match: np.ndarray
+    record_id: np.ndarray
     tile_of: np.ndarray  # tile id or None
     flags: list[list[dict[str, str]]]
     lod: np.ndarray = field(init=False)
@@ -253,10 +260,6 @@ class _Buildings:
     def __post_init__(self) -> None:
         self.lod = np.full(len(self.frame), None, dtype=object)
         self.meshed = np.zeros(len(self.frame), dtype=bool)
-
-    @property
-    def roof(self) -> np.ndarray:
-        return self.ground + self.height
 
     @classmethod
     def prepare(
@@ -289,8 +292,11 @@ class _Buildings:
         if (~skipped).any():
             tile_of[~skipped] = scheme.assign(footprint[~skipped])
         return cls(
-            frame, parts, footprint, repaired, skipped, ground, height, has_height, tile_of, flags
-        )
+            frame, parts, footprint, repaired, skipped, ground, height, ground + height, has_height,
+            frame["roof_parts"].tolist() if "roof_parts" in frame.columns else [None] * n,
+            attrs.text(frame, "roof_type"), attrs.text(frame, "match"),
+            attrs.text(frame, "record_id"), tile_of, flags,
+        )  # fmt: skip
 
     def tile_ids(self) -> list[str]:
         """The occupied tiles, by column then row."""
@@ -336,13 +342,11 @@ def _write_tile(
     mesh_members = members[b.has_height[members]]
     if not len(mesh_members):
         return out
-    n = len(b.frame)
-    roof_parts = b.frame["roof_parts"].tolist() if "roof_parts" in b.frame.columns else [None] * n
-    roof = b.roof
     blocks: list[Block] = []
     for k, i in enumerate(mesh_members):
+        parts = attrs.parts(b.roof_parts[i])
         block, b.lod[i] = _blocks_of(
-            int(i), b.parts[i], b.ground[i], roof[i], attrs.parts(roof_parts[i]), params, b.flags, k
+            int(i), b.parts[i], b.ground[i], b.roof[i], parts, params, b.flags, k
         )
         blocks.extend(block)
     frame_t = _tile_frame(b.footprint[mesh_members], b.ground[mesh_members], crs, heights)
@@ -368,11 +372,11 @@ def _write_tile(
         b.frame,
         b.ground,
         b.height,
-        roof,
-        attrs.text(b.frame, "roof_type"),
+        b.roof,
+        b.roof_type,
         b.lod,
-        attrs.text(b.frame, "match"),
-        attrs.text(b.frame, "record_id"),
+        b.match,
+        b.record_id,
         b.flags,
     )
     extras = {"working_crs": _crs_label(crs), "heights_in_ecef": heights.in_ecef}
