@@ -145,6 +145,161 @@ def _group_iou(
         return np.where(union > 0, s_inter / union, np.nan)
 
 
+@dataclass
+class _Classes:
+    """The classes as they are assigned, step by step, and what each step has taken."""
+
+    det: np.ndarray
+    rec: np.ndarray
+    taken_d: np.ndarray
+    taken_r: np.ndarray
+
+    @classmethod
+    def empty(cls, n_det: int, n_rec: int) -> _Classes:
+        return cls(
+            np.full(n_det, "new", dtype=object),
+            np.full(n_rec, "missing", dtype=object),
+            np.zeros(n_det, bool),
+            np.zeros(n_rec, bool),
+        )
+
+    def group(self, name: str, det: np.ndarray, rec: np.ndarray) -> None:
+        """Give detections ``det`` and records ``rec`` (indices or masks) the class ``name``
+        and take them out of the later steps."""
+        self.det[det] = name
+        self.rec[rec] = name
+        self.taken_d[det] = True
+        self.taken_r[rec] = True
+
+
+def _merged(sig: Overlaps, classes: _Classes, params: CrosscheckParams) -> np.ndarray:
+    """Detections holding >= 2 records: ``merged`` on both sides. Returns the group edges
+    (mask over ``sig``)."""
+    n_det, n_rec = len(classes.det), len(classes.rec)
+    # records mostly inside one detection, >= 2 of them
+    rec_inside = sig.rec_ratio >= params.contain_ratio
+    # ... and a record that no other detection overlaps, partly inside a detection that
+    # holds another record: the segmentation missed part of the building (or joined part of
+    # it to a neighbour); it is no demolition candidate
+    anchored = np.bincount(sig.det[rec_inside], minlength=n_det) >= 1
+    lone = np.bincount(sig.rec, minlength=n_rec) == 1
+    rec_partly = (sig.rec_ratio >= params.min_overlap_ratio) & lone[sig.rec] & anchored[sig.det]
+    member = rec_inside | rec_partly
+    merged_det = np.bincount(sig.det[member], minlength=n_det) >= 2
+    e_merged = member & merged_det[sig.det]
+    classes.group("merged", merged_det, sig.rec[e_merged])
+    return e_merged
+
+
+def _split(
+    sig: Overlaps, a_rec: np.ndarray, classes: _Classes, params: CrosscheckParams
+) -> np.ndarray:
+    """Records holding >= 2 detections (among what is left): ``split`` on both sides.
+    Returns the group edges (mask over ``sig``)."""
+    # a sliver of a roof cut off by the segmentation is no second building: the pieces that
+    # count must each cover ``fragment_ratio`` of the record
+    det_inside = (
+        (sig.det_ratio >= params.contain_ratio)
+        & ~classes.taken_d[sig.det]
+        & ~classes.taken_r[sig.rec]
+    )
+    piece = det_inside & (sig.inter_m2 >= params.fragment_ratio * a_rec[sig.rec])
+    split_rec = np.bincount(sig.rec[piece], minlength=len(classes.rec)) >= 2
+    e_split = det_inside & split_rec[sig.rec]
+    classes.group("split", sig.det[e_split], split_rec)
+    return e_split
+
+
+def _pair_classes(
+    detections: np.ndarray,
+    records: np.ndarray,
+    ov: Overlaps,
+    one: Overlaps,
+    params: CrosscheckParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per 1:1 pair: ``offset``, ``matched`` or ``changed``, and the record's own
+    displacement ((k, 2) metres, record minus detection centroid)."""
+    is_offset, own = _offset_test(detections[one.det], records[one.rec], params, one.iou)
+    # a detection that bled into a touching neighbour's record moved its centroid towards it
+    # and looks shifted: the shift must hold for the detection without that bleed too
+    cand = np.flatnonzero(is_offset)
+    others = _bleeding(ov, one, cand, len(detections))
+    bled = cand[np.isin(one.det[cand], others.det)]
+    if len(bled):
+        own_part = outside_records(detections, records, others, 0.0)[one.det[bled]]
+        is_offset[bled] = _offset_test(own_part, records[one.rec[bled]], params)[0]
+    is_matched = ~is_offset & (one.iou >= params.iou_threshold)
+    cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
+    return cls, own
+
+
+def _extended(
+    detections: np.ndarray,
+    records: np.ndarray,
+    ov: Overlaps,
+    one: Overlaps,
+    cls: np.ndarray,
+    a_det: np.ndarray,
+    params: CrosscheckParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per 1:1 pair, whether its detection is ``extended``, and per detection the part
+    outside every record of the extended ones (None elsewhere)."""
+    ext = np.zeros(len(one), bool)
+    det_unrecorded = np.full(len(detections), None, dtype=object)
+    if params.extended_ratio is None:
+        return ext, det_unrecorded
+    # the part outside its own record bounds the part outside every record: only pairs
+    # where it is large enough need the geometry
+    rough = a_det[one.det] - one.inter_m2
+    cand = np.flatnonzero(
+        (cls != "offset")
+        & (rough >= params.extended_ratio * a_det[one.det])
+        & (rough >= params.extended_min_m2)
+    )
+    det_c = one.det[cand]
+    # the part no record covers: the rest may lie in another record (a register merge)
+    near = ov.subset(np.isin(ov.det, det_c))
+    parts = outside_records(detections, records, near, params.extended_buffer_m)[det_c]
+    outside = shapely.area(parts)
+    keep = (outside >= params.extended_ratio * a_det[det_c]) & (outside >= params.extended_min_m2)
+    ext[cand] = keep
+    det_unrecorded[det_c[keep]] = parts[keep]
+    return ext, det_unrecorded
+
+
+def _leftovers(
+    sig: Overlaps, covered: np.ndarray, classes: _Classes, params: CrosscheckParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """``part`` detections, held records (``merged``) and ``out_of_coverage`` records among
+    what the groups and pairs left. Returns the part and held edges (masks over ``sig``)."""
+    # parts: detections left over that lie mostly inside a record another detection already
+    # accounts for (1:1 or merged): pieces of that building, not unrecorded buildings
+    found = np.isin(classes.rec, ("matched", "offset", "changed", "merged"))
+    e_part = (
+        (sig.det_ratio >= params.contain_ratio) & (classes.det[sig.det] == "new") & found[sig.rec]
+    )
+    classes.det[sig.det[e_part]] = "part"
+    # a record left over that lies mostly inside a detection of another record's group (a
+    # piece of a split record, say) is covered by that detection with the other record:
+    # merged, not a demolition candidate
+    e_held = (
+        (classes.rec[sig.rec] == "missing")
+        & (sig.rec_ratio >= params.contain_ratio)
+        & (classes.det[sig.det] != "new")
+    )
+    classes.rec[sig.rec[e_held]] = "merged"
+    # records left alone: judged only when mostly inside coverage
+    alone = classes.rec == "missing"
+    classes.rec[alone & (covered < params.min_coverage_ratio)] = "out_of_coverage"
+    return e_part, e_held
+
+
+def _per_footprint(values: np.ndarray, at: np.ndarray, n: int) -> np.ndarray:
+    out = np.full(n, np.nan)
+    out[at] = values
+    return out
+
+
 def classify(
     detections: np.ndarray,
     records: np.ndarray,
@@ -166,102 +321,24 @@ def classify(
         Thresholds.
     """
     n_det, n_rec = len(detections), len(records)
-    det_class = np.full(n_det, "new", dtype=object)
-    rec_class = np.full(n_rec, "missing", dtype=object)
-    sig = ov.subset(significant(ov, params.min_overlap_ratio))
-
-    # merged: records mostly inside one detection, >= 2 of them
-    rec_inside = sig.rec_ratio >= params.contain_ratio
-    # ... and a record that no other detection overlaps, partly inside a detection that
-    # holds another record: the segmentation missed part of the building (or joined part of
-    # it to a neighbour); it is no demolition candidate
-    anchored = np.bincount(sig.det[rec_inside], minlength=n_det) >= 1
-    lone = np.bincount(sig.rec, minlength=n_rec) == 1
-    rec_partly = (sig.rec_ratio >= params.min_overlap_ratio) & lone[sig.rec] & anchored[sig.det]
-    member = rec_inside | rec_partly
-    merged_det = np.bincount(sig.det[member], minlength=n_det) >= 2
-    e_merged = member & merged_det[sig.det]
-    det_class[merged_det] = "merged"
-    rec_class[sig.rec[e_merged]] = "merged"
-    taken_d = merged_det.copy()
-    taken_r = np.zeros(n_rec, bool)
-    taken_r[sig.rec[e_merged]] = True
-
-    # split: detections mostly inside one record, >= 2 of them (among what is left) that are
-    # not fragments: a sliver of a roof cut off by the segmentation is no second building
     a_det = shapely.area(detections)
     a_rec = shapely.area(records)
-    det_inside = (sig.det_ratio >= params.contain_ratio) & ~taken_d[sig.det] & ~taken_r[sig.rec]
-    piece = det_inside & (sig.inter_m2 >= params.fragment_ratio * a_rec[sig.rec])
-    split_rec = np.bincount(sig.rec[piece], minlength=n_rec) >= 2
-    e_split = det_inside & split_rec[sig.rec]
-    rec_class[split_rec] = "split"
-    det_class[sig.det[e_split]] = "split"
-    taken_r |= split_rec
-    taken_d[sig.det[e_split]] = True
+    classes = _Classes.empty(n_det, n_rec)
+    sig = ov.subset(significant(ov, params.min_overlap_ratio))
+    e_merged = _merged(sig, classes, params)
+    e_split = _split(sig, a_rec, classes, params)
 
     # 1:1: mutual best IoU among the rest
-    free = ~taken_d[sig.det] & ~taken_r[sig.rec]
-    rest = sig.subset(free)
+    rest = sig.subset(~classes.taken_d[sig.det] & ~classes.taken_r[sig.rec])
     one = rest.subset(mutual_best(rest.det, rest.rec, rest.iou, n_det, n_rec))
-    is_offset, own = _offset_test(detections[one.det], records[one.rec], params, one.iou)
-    # a detection that bled into a touching neighbour's record moved its centroid towards it
-    # and looks shifted: the shift must hold for the detection without that bleed too
-    cand = np.flatnonzero(is_offset)
-    others = _bleeding(ov, one, cand, n_det)
-    bled = cand[np.isin(one.det[cand], others.det)]
-    if len(bled):
-        own_part = outside_records(detections, records, others, 0.0)[one.det[bled]]
-        is_offset[bled] = _offset_test(own_part, records[one.rec[bled]], params)[0]
-    is_matched = ~is_offset & (one.iou >= params.iou_threshold)
-    cls = np.where(is_offset, "offset", np.where(is_matched, "matched", "changed"))
-    ext = np.zeros(len(one), bool)
-    det_unrecorded = np.full(n_det, None, dtype=object)
-    if params.extended_ratio is not None:
-        # the part outside its own record bounds the part outside every record: only pairs
-        # where it is large enough need the geometry
-        rough = a_det[one.det] - one.inter_m2
-        cand = np.flatnonzero(
-            (cls != "offset")
-            & (rough >= params.extended_ratio * a_det[one.det])
-            & (rough >= params.extended_min_m2)
-        )
-        det_c = one.det[cand]
-        # the part no record covers: the rest may lie in another record (a register merge)
-        near = ov.subset(np.isin(ov.det, det_c))
-        parts = outside_records(detections, records, near, params.extended_buffer_m)[det_c]
-        outside = shapely.area(parts)
-        keep = (outside >= params.extended_ratio * a_det[det_c]) & (
-            outside >= params.extended_min_m2
-        )
-        ext[cand] = keep
-        det_unrecorded[det_c[keep]] = parts[keep]
-    det_class[one.det] = np.where(ext, "extended", cls)
+    cls, own = _pair_classes(detections, records, ov, one, params)
+    ext, det_unrecorded = _extended(detections, records, ov, one, cls, a_det, params)
+    classes.det[one.det] = np.where(ext, "extended", cls)
     # the record's building is found when the record lies mostly inside the detection
     rec_found = ext & (one.rec_ratio >= params.contain_ratio)
-    rec_class[one.rec] = np.where(rec_found, "matched", cls)
+    classes.rec[one.rec] = np.where(rec_found, "matched", cls)
 
-    # parts: detections left over that lie mostly inside a record another detection already
-    # accounts for (1:1 or merged): pieces of that building, not unrecorded buildings
-    found = np.isin(rec_class, ("matched", "offset", "changed", "merged"))
-    e_part = (
-        (sig.det_ratio >= params.contain_ratio) & (det_class[sig.det] == "new") & found[sig.rec]
-    )
-    det_class[sig.det[e_part]] = "part"
-
-    # a record left over that lies mostly inside a detection of another record's group (a
-    # piece of a split record, say) is covered by that detection with the other record:
-    # merged, not a demolition candidate
-    e_held = (
-        (rec_class[sig.rec] == "missing")
-        & (sig.rec_ratio >= params.contain_ratio)
-        & (det_class[sig.det] != "new")
-    )
-    rec_class[sig.rec[e_held]] = "merged"
-
-    # records left alone: judged only when mostly inside coverage
-    alone = rec_class == "missing"
-    rec_class[alone & (covered < params.min_coverage_ratio)] = "out_of_coverage"
+    e_part, e_held = _leftovers(sig, covered, classes, params)
 
     # links that define the classes: group edges plus the 1:1 pairs
     link = np.concatenate(
@@ -282,25 +359,19 @@ def classify(
     det_iou[det_partner < 0] = np.nan
     rec_iou[rec_partner < 0] = np.nan
 
-    offset_e = np.full(n_det, np.nan)
-    offset_n = np.full(n_det, np.nan)
     # an extended detection's centroid moved with the unrecorded part: no own offset
     own[ext] = np.nan
-    offset_e[one.det], offset_n[one.det] = own[:, 0], own[:, 1]
-    rec_off_e = np.full(n_rec, np.nan)
-    rec_off_n = np.full(n_rec, np.nan)
-    rec_off_e[one.rec], rec_off_n[one.rec] = own[:, 0], own[:, 1]
     return Classification(
-        det_class=det_class,
+        det_class=classes.det,
         det_partner=det_partner,
         det_iou=det_iou,
-        rec_class=rec_class,
+        rec_class=classes.rec,
         rec_partner=rec_partner,
         rec_iou=rec_iou,
-        det_offset_e=offset_e,
-        det_offset_n=offset_n,
-        rec_offset_e=rec_off_e,
-        rec_offset_n=rec_off_n,
+        det_offset_e=_per_footprint(own[:, 0], one.det, n_det),
+        det_offset_n=_per_footprint(own[:, 1], one.det, n_det),
+        rec_offset_e=_per_footprint(own[:, 0], one.rec, n_rec),
+        rec_offset_n=_per_footprint(own[:, 1], one.rec, n_rec),
         link_det=link_det,
         link_rec=link_rec,
         link_inter_m2=link_inter,
