@@ -117,15 +117,7 @@ def measure_buildings(
     params = params or HeightsParams()
     geoms, ids = _geometries(footprints, ids)
     n = len(geoms)
-    if dsm.shape != dtm.shape or dsm.ndim != 2:
-        raise ValueError(f"dsm {dsm.shape} and dtm {dtm.shape} must be 2-D of the same shape")
-    if (
-        abs(transform.b) > 0
-        or abs(transform.d) > 0
-        or abs(abs(transform.e) - transform.a) > 1e-9 * transform.a
-    ):
-        raise ValueError("transform must be north-up with square pixels")
-    gsd = float(transform.a)
+    gsd = _check_window(dsm, dtm, transform)
     shape = dsm.shape
     dsm = _as_nan(dsm, nodata)
     dtm = _as_nan(dtm, nodata)
@@ -143,38 +135,14 @@ def measure_buildings(
         exclude=exclude,
     )  # fmt: skip
 
-    hp = float(params.height_percentile)
-    qs = sorted({50.0, 70.0, 90.0, hp})
     full = zonal_stats(labels, dsm, n, percentiles=(50.0,))
-    roof_e = zonal_stats(eroded, dsm, n, percentiles=qs)
-    roof_f = zonal_stats(labels, dsm, n, percentiles=qs)
-    small = roof_e.count < params.min_roof_pixels
-    roof = _choose(small, roof_f, roof_e)
-    from_points = np.zeros(n, bool)
-    if roof_points is not None:
-        from_points = roof_points.count >= params.min_roof_points
-        picked = _choose(from_points, roof_points, roof)
-        # Counts stay the DSM's (coverage, uncertainty); the elevations come from the points.
-        roof = ZonalStats(roof.count, roof.total, picked.minimum, picked.maximum, picked.mean,
-                          picked.percentiles)  # fmt: skip
+    roof = _Roof.of(labels, eroded, dsm, n, params, roof_points)
     ground = _ground(labels, rings, dsm, dtm, n, params, ground_interpolated)
-
-    # valid_fraction over the whole footprint, also the part outside the window.
-    left, top = transform.c, transform.f
-    box = shapely.box(left, top - shape[0] * gsd, left + shape[1] * gsd, top)
-    area = shapely.area(geoms)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        in_window = np.where(area > 0, shapely.area(shapely.intersection(geoms, box)) / area, 0.0)
-        valid_fraction = np.where(full.total > 0, full.count / full.total, 0.0) * in_window
-
-    spread = roof.percentiles[90.0] - roof.percentiles[50.0]
-    height = roof.percentiles[hp] - ground.z
+    valid_fraction = _valid_fraction(geoms, full, transform, shape)
+    spread = roof.stats.percentiles[90.0] - roof.stats.percentiles[50.0]
+    height = roof.stats.percentiles[float(params.height_percentile)] - ground.z
+    shapes = _Shapes.empty(n)
     pixels = _RoofPixels.of(labels, n, eroded, erosion_px, dsm, gsd)
-    types: list[str | None] = [None] * n
-    planes_out: list[list[dict[str, float]] | None] = [None] * n
-    parts_out: list[list[dict[str, object]] | None] = [None] * n
-    eave = np.full(n, np.nan)
-    ridge = np.full(n, np.nan)
     for i in range(n):
         fl = flags[i]
         if any(f["code"] == "not_polygonal" for f in fl):
@@ -184,46 +152,149 @@ def measure_buildings(
             fl.append(flag("outside_raster"))
             height[i] = np.nan
             continue
-        points_count = None if roof_points is None or from_points[i] else roof_points.count[i]
         if not _quality(
-            fl, float(height[i]), float(valid_fraction[i]), int(roof.count[i]), bool(small[i]),
-            points_count, ground, i, params,
+            fl, float(height[i]), float(valid_fraction[i]), int(roof.stats.count[i]),
+            bool(roof.small[i]), roof.points_count(i), ground, i, params,
         ):  # fmt: skip
             height[i] = np.nan
             continue
-        shape_i = _roof_shape(pixels, i, bool(small[i]), transform, ids[i], params)
-        rs = shape_i.roof
-        types[i], planes_out[i] = rs.roof_type, shape_i.planes
-        if rs.inlier_fraction < params.vegetation_inlier_fraction:
+        shape_i = _roof_shape(pixels, i, bool(roof.small[i]), transform, ids[i], params)
+        if shape_i.roof.inlier_fraction < params.vegetation_inlier_fraction:
             fl.append(
-                flag("possible_vegetation", f"{rs.inlier_fraction:.0%} of roof cells on planes")
+                flag(
+                    "possible_vegetation",
+                    f"{shape_i.roof.inlier_fraction:.0%} of roof cells on planes",
+                )
             )
-        eave[i] = rs.eave_z - ground.z[i]
-        ridge[i] = rs.ridge_z - ground.z[i]
-        if rs.roof_type == "multi-level" and len(rs.levels) > 1:
+        shapes.put(i, shape_i, float(ground.z[i]))
+        if shape_i.roof.roof_type == "multi-level" and len(shape_i.roof.levels) > 1:
             r0, r1, c0, c1 = pixels.box(i)
-            parts_out[i] = roof_parts(
-                labels[r0:r1, c0:c1] == i + 1, dsm[r0:r1, c0:c1], rs.levels,
-                min_area_m2=rs.level_min_area_m2,
+            shapes.parts[i] = roof_parts(
+                labels[r0:r1, c0:c1] == i + 1, dsm[r0:r1, c0:c1], shape_i.roof.levels,
+                min_area_m2=shape_i.roof.level_min_area_m2,
                 transform=transform * Affine.translation(c0, r0), footprint=geoms[i],
                 ground_z=float(ground.z[i]), params=params,
             )  # fmt: skip
-
-    measured = np.isfinite(height)
     unc = height_uncertainty_m(
-        height_spread=spread, roof_count=roof.count, ground_mad_m=ground.mad,
+        height_spread=spread, roof_count=roof.stats.count, ground_mad_m=ground.mad,
         ground_count=ground.count, ground_range_m=ground.maximum - ground.minimum,
         interpolated_fraction=ground.interpolated, valid_fraction=valid_fraction,
         from_footprint=~ground.from_ring, params=params,
     )  # fmt: skip
-    m = np.where(measured, 1.0, np.nan)
+    return _table(ids, flags, ground, roof.stats, height, shapes, valid_fraction, spread, unc)
+
+
+def _check_window(dsm: np.ndarray, dtm: np.ndarray, transform: Affine) -> float:
+    """The window's pixel size (m), after checking the rasters agree and are north-up."""
+    if dsm.shape != dtm.shape or dsm.ndim != 2:
+        raise ValueError(f"dsm {dsm.shape} and dtm {dtm.shape} must be 2-D of the same shape")
+    if (
+        abs(transform.b) > 0
+        or abs(transform.d) > 0
+        or abs(abs(transform.e) - transform.a) > 1e-9 * transform.a
+    ):
+        raise ValueError("transform must be north-up with square pixels")
+    return float(transform.a)
+
+
+def _valid_fraction(
+    geoms: np.ndarray, full: ZonalStats, transform: Affine, shape: tuple[int, ...]
+) -> np.ndarray:
+    """Share of each footprint with valid DSM cells, over the whole footprint: the part
+    outside the window counts as missing."""
+    gsd = float(transform.a)
+    left, top = transform.c, transform.f
+    box = shapely.box(left, top - shape[0] * gsd, left + shape[1] * gsd, top)
+    area = shapely.area(geoms)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        in_window = np.where(area > 0, shapely.area(shapely.intersection(geoms, box)) / area, 0.0)
+        return np.where(full.total > 0, full.count / full.total, 0.0) * in_window
+
+
+@dataclass(frozen=True)
+class _Roof:
+    """Per footprint: the roof's elevation statistics, from the eroded roof (all its cells
+    for ``small`` footprints), their elevations from the cloud's roof points where it has
+    ``min_roof_points`` of them (``from_points``)."""
+
+    stats: ZonalStats
+    small: np.ndarray  # bool
+    from_points: np.ndarray  # bool
+    point_counts: np.ndarray | None  # the cloud's roof points per footprint, if a cloud
+
+    @classmethod
+    def of(
+        cls,
+        labels: np.ndarray,
+        eroded: np.ndarray,
+        dsm: np.ndarray,
+        n: int,
+        params: HeightsParams,
+        roof_points: ZonalStats | None,
+    ) -> _Roof:
+        qs = sorted({50.0, 70.0, 90.0, float(params.height_percentile)})
+        roof_e = zonal_stats(eroded, dsm, n, percentiles=qs)
+        roof_f = zonal_stats(labels, dsm, n, percentiles=qs)
+        small = roof_e.count < params.min_roof_pixels
+        roof = _choose(small, roof_f, roof_e)
+        if roof_points is None:
+            return cls(roof, small, np.zeros(n, bool), None)
+        from_points = roof_points.count >= params.min_roof_points
+        picked = _choose(from_points, roof_points, roof)
+        # Counts stay the DSM's (coverage, uncertainty); the elevations come from the points.
+        roof = ZonalStats(roof.count, roof.total, picked.minimum, picked.maximum, picked.mean,
+                          picked.percentiles)  # fmt: skip
+        return cls(roof, small, from_points, roof_points.count)
+
+    def points_count(self, i: int) -> int | None:
+        """Footprint ``i``'s roof points where the cloud had too few (the roof then comes
+        from the DSM); None without a cloud or when the points were used."""
+        if self.point_counts is None or self.from_points[i]:
+            return None
+        return self.point_counts[i]
+
+
+@dataclass(frozen=True)
+class _Shapes:
+    """The roof-shape columns, filled building by building."""
+
+    types: list[str | None]
+    planes: list[list[dict[str, float]] | None]
+    parts: list[list[dict[str, object]] | None]
+    eave: np.ndarray  # m above ground
+    ridge: np.ndarray
+
+    @classmethod
+    def empty(cls, n: int) -> _Shapes:
+        return cls([None] * n, [None] * n, [None] * n, np.full(n, np.nan), np.full(n, np.nan))
+
+    def put(self, i: int, shape: _Shape, ground_z: float) -> None:
+        self.types[i], self.planes[i] = shape.roof.roof_type, shape.planes
+        self.eave[i] = shape.roof.eave_z - ground_z
+        self.ridge[i] = shape.roof.ridge_z - ground_z
+
+
+def _table(
+    ids: Sequence[str],
+    flags: list[list[dict[str, str]]],
+    ground: _Ground,
+    roof: ZonalStats,
+    height: np.ndarray,
+    shapes: _Shapes,
+    valid_fraction: np.ndarray,
+    spread: np.ndarray,
+    unc: np.ndarray,
+) -> pd.DataFrame:
+    """The output table, :data:`COLUMNS`: each group of columns nulled where its part of
+    the measurement failed (flags)."""
+    m = np.where(np.isfinite(height), 1.0, np.nan)
     has_ground = np.isfinite(ground.z) & np.array(
         [not _null(f) or _only(f, "negative_height") for f in flags], dtype=bool
     )
     g = np.where(has_ground, 1.0, np.nan)
     has_roof = np.array([not any(x["code"] in _NO_ROOF for x in f) for f in flags], dtype=bool)
     r = np.where(has_roof, 1.0, np.nan)
-    table = pd.DataFrame(
+    return pd.DataFrame(
         {
             "id": list(ids),
             "ground_z": ground.z * g,
@@ -235,11 +306,11 @@ def measure_buildings(
             "roof_z_max": roof.maximum * r,
             "roof_z_min": roof.minimum * r,
             "height": height * m,
-            "eave_height": eave * m,
-            "ridge_height": ridge * m,
-            "roof_type": types,
-            "roof_planes": planes_out,
-            "roof_parts": parts_out,
+            "eave_height": shapes.eave * m,
+            "ridge_height": shapes.ridge * m,
+            "roof_type": shapes.types,
+            "roof_planes": shapes.planes,
+            "roof_parts": shapes.parts,
             "valid_fraction": valid_fraction,
             "ground_interpolated_fraction": ground.interpolated * g,
             "height_spread": spread * r,
@@ -250,7 +321,6 @@ def measure_buildings(
         },
         columns=list(COLUMNS),
     )
-    return table
 
 
 @dataclass(frozen=True)
