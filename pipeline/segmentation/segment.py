@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from contextlib import contextmanager
+from dataclasses import dataclass
 
 import cv2
 import geopandas as gpd
@@ -225,6 +226,54 @@ def segment_window(
         raise UserInputError("window transform must be north-up with square pixels")
     rule = card.kind == "rule" or params.fusion == "rule"
     with _timed(profile, "read_resample"):
+        inputs = _Inputs.of(rasters, gsd, card, params, rule=rule, card_path=card_path)
+    interior = None
+    if rule:
+        p = np.ones(inputs.model["ndsm"].shape, np.float32)
+    else:
+        p, interior = _model_probability(
+            inputs.model, transform, card, session, params, card_path, profile, window_px
+        )
+    with _timed(profile, "fusion_cleanup"):
+        p, labels_m = _instances(p, interior, inputs, card, params, rule=rule)
+    with _timed(profile, "to_window_grid"):
+        prob_w = to_window_grid(p.astype(np.float32, copy=False), inputs.ndsm.shape)
+        if prob_w is p:
+            prob_w = prob_w.copy()
+        if params.fusion != "model":
+            prob_w *= height_gate(inputs.ndsm, params)
+        # bilinear weights and gates lie in [0, 1]: only float round-off to clip
+        np.clip(prob_w, 0.0, 1.0, out=prob_w)
+        labels_w = _refine_labels(labels_m, prob_w, params.threshold, inputs.ndsm.shape)
+        if inputs.valid is not None:
+            invalid = ~inputs.valid
+            prob_w[invalid] = np.nan
+            labels_w[invalid] = 0
+    return prob_w, labels_w
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    """The window's layers as the segmentation reads them."""
+
+    ndsm: np.ndarray  # working grid, metres, NaN = nodata
+    gsd_m: float  # of the working grid
+    model: dict[str, np.ndarray]  # the layers the card and the gates use, on the model grid
+    multi_return: np.ndarray | None  # working grid (the lidar gate works there)
+    residual: np.ndarray | None  # the planar-roof test's residuals, model grid (nearest)
+    valid: np.ndarray | None  # working grid: nDSM and the imagery the model reads
+
+    @classmethod
+    def of(
+        cls,
+        rasters: Mapping[str, np.ndarray],
+        gsd: float,
+        card: ModelCard,
+        params: SegmentParams,
+        *,
+        rule: bool,
+        card_path: str,
+    ) -> _Inputs:
         if "ndsm" not in rasters:
             have = list(layers_from_rasters(rasters))
             raise MissingChannelError("ndsm", have, model=card.source, card=card_path)
@@ -237,14 +286,13 @@ def segment_window(
         if "dsm_slope" in card.channel_names:
             needed.add("dsm")
         layers, valid = window_layers(rasters, sorted(needed))
-        shape = layers["ndsm"].shape
         m = to_model_grid(layers, gsd, card.gsd_m, valid=valid)
         # the lidar gate's layer stays on the working grid (gated there, see fusion.py)
         multi_return = None
         if params.multi_return_max is not None and "multi_return" in rasters:
             multi_return = window_layers(rasters, ["multi_return"])[0]["multi_return"]
-        # the planar-roof test's layer goes to the model grid by nearest neighbour (no averaging
-        # of residuals across a roof edge)
+        # the planar-roof test's layer goes to the model grid by nearest neighbour (no
+        # averaging of residuals across a roof edge)
         residual_m = None
         if "plane_residual" in rasters and params.planar_test_on(rule=rule):
             residual = window_layers(rasters, ["plane_residual"])[0]["plane_residual"]
@@ -257,89 +305,102 @@ def segment_window(
                 v = valid.get(name)
                 if name in card.channel_names and v is not None:
                     valid_w = v if valid_w is None else valid_w & v
+        return cls(layers["ndsm"], gsd, m, multi_return, residual_m, valid_w)
+
+
+def _model_probability(
+    m: dict[str, np.ndarray],
+    transform: Affine,
+    card: ModelCard,
+    session: ort.InferenceSession | None,
+    params: SegmentParams,
+    card_path: str,
+    profile: dict[str, float] | None,
+    window_px: int | None,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The model's building probability (its building and edge classes) on the model grid,
+    and the building interior (edge class excluded) when instances split on edges."""
+    if session is None:
+        raise UserInputError(f"model {card.source} is kind 'onnx' but has no session")
+    with _timed(profile, "channels"):
+        stack, valid_m = _build(
+            m, card.channel_names, card.gsd_m, model=card.source, card=card_path
+        )
+        x = normalise(stack, valid_m, card)
+        del stack
+    if window_px is None:
+        window_px = LARGE_WINDOW_PX if _dynamic_spatial(session, card) else card.window_px
+    with _timed(profile, "model"):
+        probs = predict(
+            x,
+            valid_m,
+            card,
+            session,
+            batch_windows=params.batch_windows,
+            origin_px=(round(-transform.f / card.gsd_m), round(transform.c / card.gsd_m)),
+            window_px=window_px,
+        )
+    p = probs[card.building_class].copy()
     interior = None
-    if not rule:
-        if session is None:
-            raise UserInputError(f"model {card.source} is kind 'onnx' but has no session")
-        with _timed(profile, "channels"):
-            stack, valid_m = _build(
-                m, card.channel_names, card.gsd_m, model=card.source, card=card_path
-            )
-            x = normalise(stack, valid_m, card)
-            del stack
-        if window_px is None:
-            window_px = LARGE_WINDOW_PX if _dynamic_spatial(session, card) else card.window_px
-        with _timed(profile, "model"):
-            probs = predict(
-                x,
-                valid_m,
-                card,
-                session,
-                batch_windows=params.batch_windows,
-                origin_px=(round(-transform.f / card.gsd_m), round(transform.c / card.gsd_m)),
-                window_px=window_px,
-            )
-        p = probs[card.building_class].copy()
-        if card.edge_class is not None:
-            p += probs[card.edge_class]
-            if params.split_on_edges:
-                interior = probs[card.building_class] >= params.interior_threshold
-        del probs
+    if card.edge_class is not None:
+        p += probs[card.edge_class]
+        if params.split_on_edges:
+            interior = probs[card.building_class] >= params.interior_threshold
+    return p, interior
+
+
+def _instances(
+    p: np.ndarray,
+    interior: np.ndarray | None,
+    inputs: _Inputs,
+    card: ModelCard,
+    params: SegmentParams,
+    *,
+    rule: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fusion and clean-up on the model grid: the probability times the physical gates
+    (returned, without the height gate, which the window grid applies at its own
+    resolution) and the building instances from it, cleaned, split and re-merged."""
+    m = inputs.model
+    if params.fusion != "model":
+        gates = model_grid_gates(
+            m,
+            params,
+            rule=rule,
+            gsd_m=card.gsd_m,
+            native=(inputs.ndsm, inputs.gsd_m),
+            multi_return=inputs.multi_return,
+        )
+        if gates is not None:
+            p = p * gates
+        fused_m = p * height_gate(m["ndsm"], params)
     else:
-        p = np.ones(m["ndsm"].shape, np.float32)
-    with _timed(profile, "fusion_cleanup"):
-        if params.fusion != "model":
-            gates = model_grid_gates(
-                m,
-                params,
-                rule=rule,
-                gsd_m=card.gsd_m,
-                native=(layers["ndsm"], gsd),
-                multi_return=multi_return,
-            )
-            if gates is not None:
-                p = p * gates
-            fused_m = p * height_gate(m["ndsm"], params)
-        else:
-            fused_m = p
-        fused_m = np.where(np.isfinite(m["ndsm"]), fused_m, 0.0).astype(np.float32)
-        mask_m = clean_mask(
-            fused_m >= params.threshold,
-            card.gsd_m,
-            open_radius_m=params.open_radius_m,
-            min_area_m2=params.min_area_m2,
-            max_hole_m2=params.max_hole_m2,
+        fused_m = p
+    fused_m = np.where(np.isfinite(m["ndsm"]), fused_m, 0.0).astype(np.float32)
+    mask_m = clean_mask(
+        fused_m >= params.threshold,
+        card.gsd_m,
+        open_radius_m=params.open_radius_m,
+        min_area_m2=params.min_area_m2,
+        max_hole_m2=params.max_hole_m2,
+    )
+    labels_m, levels_m = label_instances(
+        mask_m,
+        card.gsd_m,
+        interior=interior,
+        ndsm=m["ndsm"],
+        step_m=split_step(params, m, rule=rule),
+        min_area_m2=params.min_area_m2,
+    )
+    if interior is not None:  # split parts of one roof (same material) merge again
+        labels_m = merge_building_parts(
+            labels_m, m, params, card.gsd_m, levels_m, native_ndsm=inputs.ndsm
         )
-        labels_m, levels_m = label_instances(
-            mask_m,
-            card.gsd_m,
-            interior=interior,
-            ndsm=m["ndsm"],
-            step_m=split_step(params, m, rule=rule),
-            min_area_m2=params.min_area_m2,
+    if inputs.residual is not None:
+        labels_m = drop_nonplanar(
+            labels_m, inputs.residual, params.planar_seed_max_m, params.planar_min_share
         )
-        if interior is not None:  # split parts of one roof (same material) merge again
-            labels_m = merge_building_parts(
-                labels_m, m, params, card.gsd_m, levels_m, native_ndsm=layers["ndsm"]
-            )
-        if residual_m is not None:
-            labels_m = drop_nonplanar(
-                labels_m, residual_m, params.planar_seed_max_m, params.planar_min_share
-            )
-    with _timed(profile, "to_window_grid"):
-        prob_w = to_window_grid(p.astype(np.float32, copy=False), shape)
-        if prob_w is p:
-            prob_w = prob_w.copy()
-        if params.fusion != "model":
-            prob_w *= height_gate(layers["ndsm"], params)
-        # bilinear weights and gates lie in [0, 1]: only float round-off to clip
-        np.clip(prob_w, 0.0, 1.0, out=prob_w)
-        labels_w = _refine_labels(labels_m, prob_w, params.threshold, shape)
-        if valid_w is not None:
-            invalid = ~valid_w
-            prob_w[invalid] = np.nan
-            labels_w[invalid] = 0
-    return prob_w, labels_w
+    return p, labels_m
 
 
 def footprints_from_mask(
