@@ -141,126 +141,165 @@ def evaluate(
     crs = predicted.crs or truth.crs
     if truth.crs is not None and crs is not None and truth.crs != crs:
         truth = truth.to_crs(crs)
-    pred_g = np.asarray(predicted.geometry.values, dtype=object)
-    truth_g = np.asarray(truth.geometry.values, dtype=object)
     if valid is not None:
-        vmask, vt = valid
-        shapes = rasterio.features.shapes(
-            vmask.astype(np.uint8), mask=vmask, connectivity=8, transform=vt
-        )
-        area = shapely.union_all([shapely.geometry.shape(g) for g, _ in shapes])
-
-        def inside(g: np.ndarray) -> np.ndarray:
-            if len(g) == 0:
-                return np.zeros(0, bool)
-            a = shapely.area(g)
-            return shapely.area(shapely.intersection(g, area)) >= min_valid_fraction * a
-
-        kp, kt = inside(pred_g), inside(truth_g)
+        area = _valid_polygon(*valid)
+        kp = _inside(predicted, area, min_valid_fraction)
+        kt = _inside(truth, area, min_valid_fraction)
         if (~kt).any():
             notes.append(f"{int((~kt).sum())} truth buildings outside the valid area left out")
-        pred_g, truth_g = pred_g[kp], truth_g[kt]
-        truth = truth[kt]
-        predicted = predicted[kp]
-    pixel_pred, pixel_truth = pred_g, truth_g
+        predicted, truth = predicted[kp], truth[kt]
+    pixel_pred = np.asarray(predicted.geometry.values, dtype=object)
+    pixel_truth = np.asarray(truth.geometry.values, dtype=object)
     if min_area_m2 > 0:
-        kp, kt = shapely.area(pred_g) >= min_area_m2, shapely.area(truth_g) >= min_area_m2
+        kp, kt = shapely.area(pixel_pred) >= min_area_m2, shapely.area(pixel_truth) >= min_area_m2
         notes.append(
             f"objects below {min_area_m2} m2 ignored: {int((~kt).sum())} truth, "
             f"{int((~kp).sum())} predicted"
         )
-        pred_g, truth_g, truth, predicted = pred_g[kp], truth_g[kt], truth[kt], predicted[kp]
+        predicted, truth = predicted[kp], truth[kt]
+    pred_g = np.asarray(predicted.geometry.values, dtype=object)
+    truth_g = np.asarray(truth.geometry.values, dtype=object)
     ip, it, iou = match_footprints(pred_g, truth_g, iou_threshold=iou_threshold)
-    tp = len(ip)
-    prec, rec = _ratio(tp, len(pred_g)), _ratio(tp, len(truth_g))
-    objects = ObjectMetrics(
+    return EvalReport(
+        predicted=names[0],
+        truth=names[1],
+        crs=str(crs.to_string()) if crs is not None else None,
+        pixel=_pixel_metrics(pixel_pred, pixel_truth, truth_mask, valid, gsd_m),
+        objects=_object_metrics(len(pred_g), len(truth_g), iou, iou_threshold),
+        boundary=_boundary_metrics(pred_g[ip], truth_g[it]),
+        large=_large_buildings(pred_g, truth, it, min_large_m2),
+        heights=_height_metrics(predicted, truth, ip, it),
+        notes=notes,
+    )
+
+
+def _valid_polygon(mask: np.ndarray, transform: Affine) -> shapely.Geometry:
+    """The valid area (bool raster) as one (multi)polygon in the raster's CRS."""
+    shapes = rasterio.features.shapes(
+        mask.astype(np.uint8), mask=mask, connectivity=8, transform=transform
+    )
+    return shapely.union_all([shapely.geometry.shape(g) for g, _ in shapes])
+
+
+def _inside(
+    footprints: gpd.GeoDataFrame, area: shapely.Geometry, min_fraction: float
+) -> np.ndarray:
+    """Which footprints lie at least ``min_fraction`` inside ``area``."""
+    g = np.asarray(footprints.geometry.values, dtype=object)
+    if len(g) == 0:
+        return np.zeros(0, bool)
+    return shapely.area(shapely.intersection(g, area)) >= min_fraction * shapely.area(g)
+
+
+def _object_metrics(
+    n_predicted: int, n_truth: int, iou: np.ndarray, iou_threshold: float
+) -> ObjectMetrics:
+    """Object counts and scores from the one-to-one matches' IoUs."""
+    tp = len(iou)
+    prec, rec = _ratio(tp, n_predicted), _ratio(tp, n_truth)
+    return ObjectMetrics(
         iou_threshold=iou_threshold,
-        n_truth=len(truth_g),
-        n_predicted=len(pred_g),
+        n_truth=n_truth,
+        n_predicted=n_predicted,
         true_positives=tp,
-        false_positives=len(pred_g) - tp,
-        false_negatives=len(truth_g) - tp,
+        false_positives=n_predicted - tp,
+        false_negatives=n_truth - tp,
         precision=prec,
         recall=rec,
         f1=_ratio(2 * prec * rec, prec + rec),
         mean_matched_iou=float(iou.mean()) if tp else None,
     )
-    d = boundary_distances(pred_g[ip], truth_g[it])
-    boundary = BoundaryMetrics(
+
+
+def _boundary_metrics(pred: np.ndarray, truth: np.ndarray) -> BoundaryMetrics:
+    """Outline distances of matched pairs (metres)."""
+    d = boundary_distances(pred, truth)
+    return BoundaryMetrics(
         spacing_m=0.25,
         n_samples=int(d.size),
         median_m=float(np.median(d)) if d.size else None,
         mean_m=float(d.mean()) if d.size else None,
         p90_m=float(np.percentile(d, 90)) if d.size else None,
     )
-    # pixels
+
+
+def _pixel_metrics(
+    pred: np.ndarray,
+    truth: np.ndarray,
+    truth_mask: tuple[np.ndarray, Affine] | None,
+    valid: tuple[np.ndarray, Affine] | None,
+    gsd_m: float,
+) -> PixelMetrics:
+    """Pixel scores against the truth raster, or the truth polygons rasterised on the valid
+    area's grid (when it has ``gsd_m`` cells) or a ``gsd_m`` grid around both sides."""
     if truth_mask is not None:
         tmask, tt = truth_mask
         vm = None
         if valid is not None and valid[0].shape == tmask.shape and valid[1] == tt:
             vm = valid[0]
-        pixel = pixel_scores(pixel_pred, tmask, tt, vm)
+        return pixel_scores(pred, tmask, tt, vm)
+    if valid is not None and abs(valid[1].a - gsd_m) < 1e-9:
+        tt, shape = valid[1], valid[0].shape
+        vm = valid[0]
     else:
-        if valid is not None and abs(valid[1].a - gsd_m) < 1e-9:
-            tt, shape = valid[1], valid[0].shape
-            vm = valid[0]
-        else:
-            allg = np.concatenate([pixel_pred, pixel_truth])
-            bounds = tuple(shapely.total_bounds(allg)) if len(allg) else (0, 0, 1, 1)
-            tt, shape = _grid(bounds, gsd_m)
-            vm = None
-        tmask = (
-            rasterio.features.rasterize(
-                ((g, 1) for g in pixel_truth), out_shape=shape, transform=tt, dtype="uint8"
-            ).astype(bool)
-            if len(pixel_truth)
-            else np.zeros(shape, bool)
-        )
-        pixel = pixel_scores(pixel_pred, tmask, tt, vm)
-    # large buildings
+        allg = np.concatenate([pred, truth])
+        bounds = tuple(shapely.total_bounds(allg)) if len(allg) else (0, 0, 1, 1)
+        tt, shape = _grid(bounds, gsd_m)
+        vm = None
+    tmask = (
+        rasterio.features.rasterize(
+            ((g, 1) for g in truth), out_shape=shape, transform=tt, dtype="uint8"
+        ).astype(bool)
+        if len(truth)
+        else np.zeros(shape, bool)
+    )
+    return pixel_scores(pred, tmask, tt, vm)
+
+
+def _large_buildings(
+    pred: np.ndarray, truth: gpd.GeoDataFrame, it: np.ndarray, min_large_m2: float
+) -> LargeBuildings:
+    """Truth buildings of at least ``min_large_m2``: matched (index ``it``) and detected
+    (half covered by the predictions)."""
+    truth_g = np.asarray(truth.geometry.values, dtype=object)
     t_area = shapely.area(truth_g) if len(truth_g) else np.zeros(0)
     large = t_area >= min_large_m2
     matched = np.zeros(len(truth_g), bool)
     matched[it] = True
     detected = np.zeros(len(truth_g), bool)
-    if len(pred_g) and len(truth_g):
-        union_pred = shapely.union_all(pred_g)
-        cover = shapely.area(shapely.intersection(truth_g, union_pred))
+    if len(pred) and len(truth_g):
+        cover = shapely.area(shapely.intersection(truth_g, shapely.union_all(pred)))
         detected = cover >= 0.5 * t_area
     ids = (
         truth["id"].astype(str).to_numpy()
         if "id" in truth.columns
         else np.array([str(i) for i in range(len(truth_g))])
     )
-    large_m = LargeBuildings(
+    return LargeBuildings(
         min_area_m2=min_large_m2,
         n=int(large.sum()),
         matched=int((large & matched).sum()),
         detected=int((large & detected).sum()),
         missed_ids=[str(x) for x in ids[large & ~detected]][:50],
     )
-    heights = None
-    if "height" in truth.columns and "height" in predicted.columns and tp:
-        hp = predicted["height"].to_numpy(dtype=float)[ip]
-        ht = truth["height"].to_numpy(dtype=float)[it]
-        ok = np.isfinite(hp) & np.isfinite(ht)
-        e = hp[ok] - ht[ok]
-        heights = HeightMetrics(
-            n=int(ok.sum()),
-            median_abs_m=float(np.median(np.abs(e))) if e.size else None,
-            rmse_m=float(np.sqrt(np.mean(e**2))) if e.size else None,
-            bias_m=float(np.median(e)) if e.size else None,
-        )
-    return EvalReport(
-        predicted=names[0],
-        truth=names[1],
-        crs=str(crs.to_string()) if crs is not None else None,
-        pixel=pixel,
-        objects=objects,
-        boundary=boundary,
-        large=large_m,
-        heights=heights,
-        notes=notes,
+
+
+def _height_metrics(
+    predicted: gpd.GeoDataFrame, truth: gpd.GeoDataFrame, ip: np.ndarray, it: np.ndarray
+) -> HeightMetrics | None:
+    """Height errors (metres, predicted minus truth) of the matched pairs, when both sides
+    have heights."""
+    if "height" not in truth.columns or "height" not in predicted.columns or not len(ip):
+        return None
+    hp = predicted["height"].to_numpy(dtype=float)[ip]
+    ht = truth["height"].to_numpy(dtype=float)[it]
+    ok = np.isfinite(hp) & np.isfinite(ht)
+    e = hp[ok] - ht[ok]
+    return HeightMetrics(
+        n=int(ok.sum()),
+        median_abs_m=float(np.median(np.abs(e))) if e.size else None,
+        rmse_m=float(np.sqrt(np.mean(e**2))) if e.size else None,
+        bias_m=float(np.median(e)) if e.size else None,
     )
 
 
