@@ -128,25 +128,66 @@ def refine(
         Huber threshold in units of ``sigma_px`` on each point's 2D residual norm; ``None`` for
         plain least squares.
     """
-    pri = priors or Priors()
-    cols = _ROT_COLS[dof]
-    p = 3 + len(cols)
+    problem = _Problem(P, xy, fx, fy, sigma_px, priors or Priors(), huber_k, _ROT_COLS[dof])
     R = np.asarray(R, float).copy()
     C = np.asarray(C, float).copy()
+    out = problem.evaluate(R, C)
+    if out is None:
+        return _failed(R, C, P, xy, fx, fy, problem.p)
+    R, C, out, it, converged = _levenberg_marquardt(problem, R, C, out, max_iter)
+    cov, vf, condition = _covariance(out, problem)
+    _, z = reprojection(R, C, P, xy, fx, fy)
+    return Refined(
+        R,
+        C,
+        cov,
+        out.r_px,
+        out.w,
+        vf,
+        condition,
+        it,
+        converged,
+        bool(np.all(z > 0)),
+        out.cost,
+        int(out.J.shape[0] - problem.p),
+    )
 
-    def evaluate(Rc: NDArray, Cc: NDArray, jac: bool):
-        v = P - Cc
-        Xc = v @ Rc.T
-        z = Xc[:, 2]
-        if np.any(z <= 1e-6):
-            return None
-        x, y = Xc[:, 0] / z, Xc[:, 1] / z
-        r_px = np.column_stack((fx * (x - xy[:, 0]), fy * (y - xy[:, 1])))
-        e = np.linalg.norm(r_px, axis=1) / sigma_px
-        w = _huber_weights(e, huber_k)
-        cost = _huber_cost(e, huber_k)
-        extra_r, extra_J = [], []
-        phi = None
+
+@dataclass(frozen=True)
+class _Step:
+    """The objective at one pose: cost, pixel residuals, Huber weights, and the whitened
+    Jacobian and residual vector (pixel rows then prior rows)."""
+
+    cost: float
+    r_px: NDArray
+    w: NDArray
+    J: NDArray
+    r: NDArray
+
+
+@dataclass(frozen=True)
+class _Problem:
+    """The whitened least-squares problem of :func:`refine`."""
+
+    P: NDArray
+    xy: NDArray
+    fx: float
+    fy: float
+    sigma_px: float
+    priors: Priors
+    huber_k: float | None
+    cols: list[int]  # free rotation components (world frame)
+
+    @property
+    def p(self) -> int:
+        return 3 + len(self.cols)
+
+    def _prior_rows(self, Rc: NDArray, Cc: NDArray) -> tuple[list[float], list[NDArray]]:
+        """Whitened prior residuals and their Jacobian rows: heading and tilt against the
+        sensor rotation, the camera's known height."""
+        pri, cols, p = self.priors, self.cols, self.p
+        extra_r: list[float] = []
+        extra_J: list[NDArray] = []
         if pri.R_sensor is not None and (pri.heading_sigma_rad or pri.tilt_sigma_rad) and cols:
             phi = log_so3(Rc.T @ pri.R_sensor)
             for k in cols:
@@ -161,29 +202,43 @@ def refine(
             row = np.zeros(p)
             row[2] = 1.0 / pri.camera_up_sigma_m
             extra_J.append(row)
-        cost += float(np.sum(np.square(extra_r)))
-        if not jac:
-            return cost, r_px, w
-        J = _jacobian(Rc, x, y, z, fx, fy)[:, [0, 1, 2] + [3 + k for k in cols]]
+        return extra_r, extra_J
+
+    def evaluate(self, Rc: NDArray, Cc: NDArray) -> _Step | None:
+        """The objective at pose (Rc, Cc); None when a point is behind the camera."""
+        Xc = (self.P - Cc) @ Rc.T
+        z = Xc[:, 2]
+        if np.any(z <= 1e-6):
+            return None
+        x, y = Xc[:, 0] / z, Xc[:, 1] / z
+        r_px = np.column_stack((self.fx * (x - self.xy[:, 0]), self.fy * (y - self.xy[:, 1])))
+        e = np.linalg.norm(r_px, axis=1) / self.sigma_px
+        w = _huber_weights(e, self.huber_k)
+        extra_r, extra_J = self._prior_rows(Rc, Cc)
+        cost = _huber_cost(e, self.huber_k) + float(np.sum(np.square(extra_r)))
+        J = _jacobian(Rc, x, y, z, self.fx, self.fy)[:, [0, 1, 2] + [3 + k for k in self.cols]]
         sw = np.repeat(np.sqrt(w), 2)
-        Jw = J * (sw / sigma_px)[:, None]
-        rw = (r_px / sigma_px).reshape(-1) * sw
+        Jw = J * (sw / self.sigma_px)[:, None]
+        rw = (r_px / self.sigma_px).reshape(-1) * sw
         if extra_r:
             Jw = np.vstack((Jw, np.array(extra_J)))
             rw = np.concatenate((rw, np.array(extra_r)))
-        return cost, r_px, w, Jw, rw
+        return _Step(cost, r_px, w, Jw, rw)
 
-    out = evaluate(R, C, True)
-    if out is None:
-        return _failed(R, C, P, xy, fx, fy, p)
-    cost, r_px, w, J, r = out
+
+def _levenberg_marquardt(
+    problem: _Problem, R: NDArray, C: NDArray, out: _Step, max_iter: int
+) -> tuple[NDArray, NDArray, _Step, int, bool]:
+    """Damped Gauss-Newton steps from (R, C) until the step or the gain vanishes; returns
+    the pose, its objective, the iterations and whether it converged."""
+    cols = problem.cols
     lam = 1e-4
     converged = False
     it = 0
     for _ in range(max_iter):
         it += 1
-        H = J.T @ J
-        g = J.T @ r
+        H = out.J.T @ out.J
+        g = out.J.T @ out.r
         D = np.diag(np.maximum(np.diag(H), 1e-12))
         try:
             delta = -np.linalg.solve(H + lam * D, g)
@@ -193,20 +248,18 @@ def refine(
         wv = np.zeros(3)
         wv[cols] = delta[3:]
         Rn = R @ exp_so3(wv).T
-        trial = evaluate(Rn, Cn, True)
+        trial = problem.evaluate(Rn, Cn)
         small = np.max(np.abs(delta[:3])) < 1e-7 and np.max(np.abs(delta[3:]), initial=0) < 1e-9
         if small and lam <= 1e-3:
             # An undamped step this small: at the minimum to float precision (the cost may
             # then rise by rounding only, which must not start a damping loop).
-            if trial is not None and trial[0] <= cost:
-                R, C = Rn, Cn
-                cost, r_px, w, J, r = trial
+            if trial is not None and trial.cost <= out.cost:
+                R, C, out = Rn, Cn, trial
             converged = True
             break
-        if trial is not None and trial[0] <= cost:
-            R, C = Rn, Cn
-            relgain = (cost - trial[0]) / max(cost, 1e-30)
-            cost, r_px, w, J, r = trial
+        if trial is not None and trial.cost <= out.cost:
+            relgain = (out.cost - trial.cost) / max(out.cost, 1e-30)
+            R, C, out = Rn, Cn, trial
             lam = max(lam / 10.0, 1e-12)
             if small or relgain < 1e-10:
                 converged = True
@@ -216,31 +269,24 @@ def refine(
             if lam > 1e10:
                 converged = True  # no further descent possible: at a minimum numerically
                 break
-    H = J.T @ J
+    return R, C, out, it, converged
+
+
+def _covariance(out: _Step, problem: _Problem) -> tuple[NDArray, float, float]:
+    """Parameter covariance (inverse normal matrix times the variance factor when it
+    exceeds 1), the variance factor, and the normal matrix's condition number."""
+    p = problem.p
+    H = out.J.T @ out.J
     ev = np.linalg.eigvalsh(H)
     condition = float(ev[-1] / ev[0]) if ev[0] > 0 else float("inf")
-    dof_resid = 2 * float(np.sum(w > 0.999)) - p
-    chi2 = float(np.sum((np.linalg.norm(r_px, axis=1) / sigma_px) ** 2 * w))
+    dof_resid = 2 * float(np.sum(out.w > 0.999)) - p
+    chi2 = float(np.sum((np.linalg.norm(out.r_px, axis=1) / problem.sigma_px) ** 2 * out.w))
     vf = max(1.0, chi2 / dof_resid) if dof_resid > 0 else 1.0
     try:
         cov = np.linalg.inv(H) * vf
     except np.linalg.LinAlgError:
         cov = np.full((p, p), np.inf)
-    _, z = reprojection(R, C, P, xy, fx, fy)
-    return Refined(
-        R,
-        C,
-        cov,
-        r_px,
-        w,
-        vf,
-        condition,
-        it,
-        converged,
-        bool(np.all(z > 0)),
-        cost,
-        int(J.shape[0] - p),
-    )
+    return cov, vf, condition
 
 
 def _failed(R, C, P, xy, fx, fy, p) -> Refined:
