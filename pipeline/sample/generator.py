@@ -24,7 +24,7 @@ from pipeline.sample.ortho import colourise, lambert, sun_vector
 from pipeline.sample.records import KINDS, make_records, record_features
 from pipeline.sample.registrations import expected_outcomes, make_registrations
 from pipeline.sample.render import TREE, Surface, render_rows
-from pipeline.sample.roofs import rasterise_roof
+from pipeline.sample.roofs import RoofRaster, rasterise_roof
 from pipeline.sample.scene import Scene, make_scene, streams
 from pipeline.sample.shadows import horizon_height, shadow_fraction
 from pipeline.sample.writer import (
@@ -223,22 +223,6 @@ def generate_sample(
         b.id: float(np.percentile(r.z_rel[np.isfinite(r.z_rel)], 70))
         for b, r in zip(scene.buildings, roofs, strict=True)
     }
-
-    # shadows: march on a coarse DSM of the whole survey
-    coarse_gsd = max(gsd_m, 0.25 if extent <= 500 else 0.5)
-    n_c = int(math.ceil(extent / coarse_gsd))
-    coarse = Grid(xmin, ymin + extent, coarse_gsd, n_c, n_c)
-    coarse_roofs = [rasterise_roof(b.footprint, b.roof, coarse) for b in scene.buildings]
-    horizon = horizon_height(
-        render_rows(scene, coarse, 0, n_c, coarse_roofs).dsm,
-        coarse_gsd,
-        scene.sun_azimuth_deg,
-        scene.sun_elevation_deg,
-    )
-    del coarse_roofs
-    fills = make_fill_groups([b.footprint.polygon for b in scene.buildings], scene.terrain)
-    sun = sun_vector(scene.sun_azimuth_deg, scene.sun_elevation_deg)
-
     paths = SamplePaths(
         orthophoto=out / "odm_orthophoto.tif",
         dsm=out / "dsm.tif",
@@ -250,6 +234,42 @@ def generate_sample(
         truth_registrations=out / "truth" / "registrations.json",
         workflow=out / "workflow.yaml",
     )
+    _write_rasters(paths, scene, grid, roofs, seed, pcrs)
+    _write_vectors(paths, scene, heights, seed, pcrs, shift)
+    write_text(paths.workflow, _workflow_text(seed, extent))
+    return paths
+
+
+def _shadow_horizon(scene: Scene, grid: Grid) -> tuple[np.ndarray, Grid]:
+    """The sun's horizon height over a coarse DSM of the whole survey (shadows march on it),
+    and that coarse grid."""
+    extent = grid.width * grid.gsd_m
+    coarse_gsd = max(grid.gsd_m, 0.25 if extent <= 500 else 0.5)
+    n_c = int(math.ceil(extent / coarse_gsd))
+    coarse = Grid(grid.x0, grid.y0, coarse_gsd, n_c, n_c)
+    coarse_roofs = [rasterise_roof(b.footprint, b.roof, coarse) for b in scene.buildings]
+    horizon = horizon_height(
+        render_rows(scene, coarse, 0, n_c, coarse_roofs).dsm,
+        coarse_gsd,
+        scene.sun_azimuth_deg,
+        scene.sun_elevation_deg,
+    )
+    return horizon, coarse
+
+
+def _write_rasters(
+    paths: SamplePaths,
+    scene: Scene,
+    grid: Grid,
+    roofs: list[RoofRaster],
+    seed: int,
+    pcrs: ProjCRS,
+) -> None:
+    """Render the orthophoto, DSM and DTM strip by strip (memory bounded by a strip)."""
+    horizon, coarse = _shadow_horizon(scene, grid)
+    fills = make_fill_groups([b.footprint.polygon for b in scene.buildings], scene.terrain)
+    sun = sun_vector(scene.sun_azimuth_deg, scene.sun_elevation_deg)
+    n_px, gsd_m = grid.width, grid.gsd_m
     rcrs = CRS.from_user_input("{}:{}".format(*pcrs.to_authority()))
     common = dict(width=n_px, height=n_px, crs=rcrs, transform=grid.transform)
     writers = [
@@ -305,6 +325,17 @@ def generate_sample(
             w.abort()
         raise
 
+
+def _write_vectors(
+    paths: SamplePaths,
+    scene: Scene,
+    heights: dict[int, float],
+    seed: int,
+    pcrs: ProjCRS,
+    shift: tuple[float, float],
+) -> None:
+    """The truth footprints, the records with their injected discrepancies, and the AR
+    object registrations with their expected outcomes."""
     urn = "urn:ogc:def:crs:{}::{}".format(*pcrs.to_authority())
     write_geojson(paths.truth_buildings, _truth_features(scene, heights), name="buildings",
                   crs_urn=urn)  # fmt: skip
@@ -324,5 +355,3 @@ def generate_sample(
     registrations = make_registrations(scene, crs_id)
     write_json(paths.registrations, registrations)
     write_json(paths.truth_registrations, expected_outcomes(registrations))
-    write_text(paths.workflow, _workflow_text(seed, extent))
-    return paths
