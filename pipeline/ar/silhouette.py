@@ -262,6 +262,25 @@ def _rows(pix_e, n_e, P_e, pix_c, P_c):
     )
 
 
+def _restart_spread(
+    ctx: _Ctx, R: NDArray, C: NDArray, gates: tuple[float, float], max_iter: int
+) -> float:
+    """How far (m, horizontal) the alignment settles from (R, C) when restarted
+    ``STABILITY_STEP_M`` to the side and along the view (inf if a restart fails).
+
+    A silhouette that pins the position brings both restarts back; one that does not (a single
+    facade filling the frame, two straight edges) lets them settle elsewhere: a linearised
+    covariance misses that."""
+    ax = R[2] - (R[2] @ [0, 0, 1.0]) * np.array([0, 0, 1.0])
+    ax /= max(np.linalg.norm(ax), 1e-9)
+    side = np.cross(ax, [0, 0, 1.0])
+    spread = 0.0
+    for d in (side, ax):
+        _, C2, _, fail = _icp(ctx, R, C + d * STABILITY_STEP_M, gates, max_iter)
+        spread = max(spread, np.inf if fail else float(np.linalg.norm((C2 - C)[:2])))
+    return spread
+
+
 def align_silhouette(
     problem_template: PoseProblem,
     scene: RayScene,
@@ -360,16 +379,7 @@ def align_silhouette(
     R, C, it, fail = _icp(ctx, R, C, (gate_px, gate_px / 3.0), max_iter)
     if fail is not None:
         return _refusal(method, fail[0], fail[1], notes, iou_initial=iou0, iterations=it)
-    # Ambiguity check: restart 0.5 m to the side and 0.5 m along the view. A silhouette that pins
-    # the position brings both back; one that does not (a single facade filling the frame,
-    # two straight edges) lets them settle elsewhere: a linearised covariance misses that.
-    ax = R[2] - (R[2] @ [0, 0, 1.0]) * np.array([0, 0, 1.0])
-    ax /= max(np.linalg.norm(ax), 1e-9)
-    side = np.cross(ax, [0, 0, 1.0])
-    spread = 0.0
-    for d in (side, ax):
-        R2, C2, _, f2 = _icp(ctx, R, C + d * STABILITY_STEP_M, (gate_px, gate_px / 3.0), max_iter)
-        spread = max(spread, np.inf if f2 else float(np.linalg.norm((C2 - C)[:2])))
+    spread = _restart_spread(ctx, R, C, (gate_px, gate_px / 3.0), max_iter)
     if spread > STABILITY_TOL_M:
         return _refusal(
             method,
