@@ -36,8 +36,10 @@ from pipeline.crosscheck.report import (
     ClassIds,
     CrosscheckReport,
     DetectionCounts,
+    DriftEstimate,
     HeightSummary,
     RecordCounts,
+    RecordsInputSummary,
 )
 from pipeline.crosscheck.zonal import part_heights
 from pipeline.errors import CRSError, InputDataError
@@ -205,7 +207,33 @@ def crosscheck(
         covered_ratio=covered,
     )
 
-    paired = rp >= 0
+    report = _report(
+        crs, cls, h, rec, det_ids, drift.estimate, summary, cov_label, params, mapping, warnings
+    )
+    return CrosscheckResult(
+        buildings=buildings,
+        records=out_records,
+        report=report,
+        unrecorded=_unrecorded(cls, det_ids, det_geoms, crs),
+    )
+
+
+def _report(
+    crs: CRS,
+    cls: Classification,
+    h: _Heights,
+    rec: _Records,
+    det_ids: np.ndarray,
+    drift: DriftEstimate,
+    summary: RecordsInputSummary | None,
+    cov_label: str,
+    params: CrosscheckParams,
+    mapping: RecordsMapping | None,
+    warnings: list[str],
+) -> CrosscheckReport:
+    """``reports/crosscheck.json``: counts and ids per class, drift, height agreement and the
+    parameters used."""
+    paired = cls.rec_partner >= 0
     known = np.isfinite(h.rec_delta)
     heights = HeightSummary(
         compared=int(known.sum()),
@@ -217,13 +245,13 @@ def crosscheck(
     )
     det_lists = {c: sorted(det_ids[cls.det_class == c].tolist()) for c in DETECTION_CLASSES}
     rec_lists = {c: sorted(rec.ids[cls.rec_class == c].tolist()) for c in RECORD_CLASSES}
-    report = CrosscheckReport(
+    return CrosscheckReport(
         working_crs=crs.to_string(),
-        detections=n_det,
-        records_total=n_rec,
+        detections=len(det_ids),
+        records_total=len(rec.ids),
         detection_counts=DetectionCounts(**{c: len(v) for c, v in det_lists.items()}),
         record_counts=RecordCounts(**{c: len(v) for c, v in rec_lists.items()}),
-        drift=drift.estimate,
+        drift=drift,
         heights=heights,
         ids=ClassIds(
             detections=det_lists,
@@ -236,12 +264,6 @@ def crosscheck(
         params=params,
         mapping=mapping,
         warnings=warnings,
-    )
-    return CrosscheckResult(
-        buildings=buildings,
-        records=out_records,
-        report=report,
-        unrecorded=_unrecorded(cls, det_ids, det_geoms, crs),
     )
 
 
