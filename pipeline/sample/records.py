@@ -88,25 +88,12 @@ def _free_lots(scene: Scene, rng: np.random.Generator, n: int, blocked: Any) -> 
     return lots
 
 
-def make_records(
-    scene: Scene, heights: dict[int, float], rng: np.random.Generator
-) -> tuple[list[tuple[str, Record]], list[dict[str, Any]]]:
-    """Records (with ids, in survey CRS, before the global shift) and their discrepancy list.
-
-    Parameters
-    ----------
-    heights:
-        Truth LoD1.2 height (m above ground) per building id.
-
-    Returns
-    -------
-    records, discrepancies
-        ``records`` as (record_id, Record) sorted by id; ``discrepancies`` entries as
-        documented in docs/sample.md (offsets in survey CRS metres).
-    """
-    buildings = scene.buildings
-    n = len(buildings)
-    polys = [b.footprint.polygon for b in buildings]
+def _assign_kinds(
+    polys: list[Polygon], rng: np.random.Generator
+) -> tuple[dict[int, str], dict[int, int]]:
+    """The discrepancy kind of each building (index) that gets one, and the partner of the
+    first building of each ``merged`` pair (touching neighbours, one record for both)."""
+    n = len(polys)
     kind_of: dict[int, str] = {}
     partner: dict[int, int] = {}
     pairs = _touching_pairs(polys)
@@ -131,17 +118,33 @@ def make_records(
         for _ in range(q):
             if free:
                 kind_of[int(free.pop())] = kind
+    return kind_of, partner
 
-    raw: list[tuple[Record, dict[str, Any] | None]] = []
-    disc: list[dict[str, Any]] = []
 
-    def entry(kind: str, ids: list[int], **details: Any) -> dict[str, Any]:
-        e = {"record_id": None, "building_ids": ids, "kind": kind, "offset_m": None}
-        e.update({"true_height": [clean_float(heights[i]) for i in ids]})
-        e.update({"record_height": None, "record_levels": None})
-        e.update(details)
-        return e
+_Raw = list[tuple[Record, dict[str, Any] | None]]
 
+
+def _entry(heights: dict[int, float], kind: str, ids: list[int], **details: Any) -> dict[str, Any]:
+    """A discrepancy entry (``record_id`` set once the records are numbered)."""
+    e = {"record_id": None, "building_ids": ids, "kind": kind, "offset_m": None}
+    e.update({"true_height": [clean_float(heights[i]) for i in ids]})
+    e.update({"record_height": None, "record_levels": None})
+    e.update(details)
+    return e
+
+
+def _building_records(
+    scene: Scene,
+    heights: dict[int, float],
+    kind_of: dict[int, str],
+    partner: dict[int, int],
+    rng: np.random.Generator,
+    raw: _Raw,
+    disc: list[dict[str, Any]],
+) -> None:
+    """Append each building's record(s), as its kind makes them, to ``raw`` (``missing``
+    ones only to ``disc``)."""
+    buildings = scene.buildings
     for idx, b in enumerate(buildings):
         kind = kind_of.get(idx)
         h = heights[b.id]
@@ -149,7 +152,7 @@ def make_records(
         jitter = np.clip(rng.normal(0.0, 0.1, 2), -0.3, 0.3)
         geom = affinity.translate(b.footprint.polygon, *jitter)
         if kind == "missing":
-            disc.append(entry("missing", [b.id]))
+            disc.append(_entry(heights, "missing", [b.id]))
         elif kind == "merged":
             if idx not in partner:
                 continue
@@ -159,41 +162,71 @@ def make_records(
             union = shapely.union(b.footprint.polygon, other.footprint.polygon, grid_size=0.001)
             rec_h = round((h * a1 + ho * a2) / (a1 + a2), 1)
             rec = Record(shapely.orient_polygons(affinity.translate(union, *jitter)), rec_h, None)
-            raw.append((rec, entry("merged", [b.id, other.id], record_height=rec_h)))
+            raw.append((rec, _entry(heights, "merged", [b.id, other.id], record_height=rec_h)))
         elif kind == "offset":
             ang, mag = rng.uniform(0, 2 * np.pi), rng.uniform(1.0, 3.0)
             off = [clean_float(mag * np.cos(ang)), clean_float(mag * np.sin(ang))]
             rh, rl = _height_attr(h, storeys, rng, True)
             rec = Record(affinity.translate(b.footprint.polygon, *off), rh, rl)
-            raw.append(
-                (rec, entry("offset", [b.id], offset_m=off, record_height=rh, record_levels=rl))
-            )
+            e = _entry(heights, "offset", [b.id], offset_m=off, record_height=rh, record_levels=rl)
+            raw.append((rec, e))
         elif kind == "wrong_height":
             delta = rng.uniform(3.5, 9.0)
             rec_h = h + delta if (rng.random() < 0.5 or h - delta < 2.5) else h - delta
             rec_h = round(rec_h, 1)
-            raw.append(
-                (Record(geom, rec_h, None), entry("wrong_height", [b.id], record_height=rec_h))
-            )
+            e = _entry(heights, "wrong_height", [b.id], record_height=rec_h)
+            raw.append((Record(geom, rec_h, None), e))
         elif kind == "split":
             for piece in _split(b.footprint, rng):
                 rh, rl = _height_attr(h, storeys, rng, False)
                 piece = affinity.translate(piece, *jitter)
-                raw.append((Record(piece, rh, rl), entry("split", [b.id], record_height=rh)))
+                e = _entry(heights, "split", [b.id], record_height=rh)
+                raw.append((Record(piece, rh, rl), e))
         else:
             rh, rl = _height_attr(h, storeys, rng, True)
             raw.append((Record(geom, rh, rl), None))
 
+
+def _demolished_records(
+    scene: Scene, heights: dict[int, float], rng: np.random.Generator, raw: _Raw
+) -> None:
+    """Append records of buildings that are gone: empty lots clear of buildings and roads."""
+    polys = [b.footprint.polygon for b in scene.buildings]
     blocked = shapely.union_all(
         [p.buffer(3.0) for p in polys]
         + [r.polygon(scene.coverage.polygon, 2.0) for r in scene.roads]
     )
-    n_demolished = max(1, round(0.03 * n))
+    n_demolished = max(1, round(0.03 * len(polys)))
     for lot in _free_lots(scene, rng, n_demolished, blocked):
         rec_h = round(float(rng.uniform(3.5, 12.0)), 1)
         lot = shapely.orient_polygons(lot)
-        raw.append((Record(lot, rec_h, None), entry("demolished", [], record_height=rec_h)))
+        raw.append(
+            (Record(lot, rec_h, None), _entry(heights, "demolished", [], record_height=rec_h))
+        )
 
+
+def make_records(
+    scene: Scene, heights: dict[int, float], rng: np.random.Generator
+) -> tuple[list[tuple[str, Record]], list[dict[str, Any]]]:
+    """Records (with ids, in survey CRS, before the global shift) and their discrepancy list.
+
+    Parameters
+    ----------
+    heights:
+        Truth LoD1.2 height (m above ground) per building id.
+
+    Returns
+    -------
+    records, discrepancies
+        ``records`` as (record_id, Record) sorted by id; ``discrepancies`` entries as
+        documented in docs/sample.md (offsets in survey CRS metres).
+    """
+    kind_of, partner = _assign_kinds([b.footprint.polygon for b in scene.buildings], rng)
+    raw: _Raw = []
+    disc: list[dict[str, Any]] = []
+    _building_records(scene, heights, kind_of, partner, rng, raw, disc)
+    _demolished_records(scene, heights, rng, raw)
+    # record ids in random order, so that they say nothing of the kind or the building
     ids = rng.permutation(len(raw))
     records: list[tuple[str, Record]] = []
     for (rec, e), k in zip(raw, ids, strict=True):
