@@ -94,20 +94,61 @@ def glb_bytes(
     if mesh.empty:
         raise ValueError("empty mesh: tiles without meshes get no GLB")
     blob = _Blob()
+    accessors = _mesh_accessors(blob, mesh)
+    ptable = property_table(blob, table)
+    gltf = g.GLTF2(
+        asset=g.Asset(
+            version="2.0",
+            generator="twin-pipeline export",
+            extras={
+                "tile_id": tile_id,
+                "frame": "local ENU, glTF y-up: (x, y, z) = (east, up, -north), metres",
+                "origin": {"longitude": frame.lon, "latitude": frame.lat, "height": frame.h},
+                **extras,
+            },
+        ),
+        scene=0,
+        scenes=[g.Scene(nodes=[0])],
+        nodes=[g.Node(mesh=0, name=f"tile {tile_id}")],
+        meshes=[g.Mesh(primitives=[_primitive(len(table["id"]))], name="buildings")],
+        materials=[
+            g.Material(
+                name="building",
+                pbrMetallicRoughness=g.PbrMetallicRoughness(
+                    baseColorFactor=[0.85, 0.85, 0.82, 1.0], metallicFactor=0.0, roughnessFactor=0.9
+                ),
+            )
+        ],
+        accessors=accessors,
+        bufferViews=blob.views,
+        buffers=[g.Buffer(byteLength=0)],
+        extensionsUsed=["EXT_mesh_features", "EXT_structural_metadata"],
+        extensions={
+            "EXT_structural_metadata": {
+                "schema": schema(with_tiles=False),
+                "propertyTables": [ptable],
+            }
+        },
+    )
+    data = blob.bytes()
+    gltf.buffers[0].byteLength = len(data)
+    gltf.set_binary_blob(data)
+    return b"".join(gltf.save_to_bytes())
+
+
+def _mesh_accessors(blob: _Blob, mesh: TileMesh) -> list[g.Accessor]:
+    """The mesh's indices, positions, normals and feature ids (accessors 0-3, in glTF's
+    y-up frame) added to ``blob``."""
     pos = gltf_from_enu(mesh.positions).astype(np.float32)
     nrm = gltf_from_enu(mesh.normals).astype(np.float32)
     nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
     fid = mesh.feature_ids.astype(np.float32)
     idx = mesh.indices.astype(np.uint32).reshape(-1)
-    n_features = len(table["id"])
-
     v_idx = blob.add(idx.tobytes(), target=g.ELEMENT_ARRAY_BUFFER, align=4)
     v_pos = blob.add(pos.tobytes(), target=g.ARRAY_BUFFER, align=4)
     v_nrm = blob.add(nrm.tobytes(), target=g.ARRAY_BUFFER, align=4)
     v_fid = blob.add(fid.tobytes(), target=g.ARRAY_BUFFER, align=4)
-    ptable = property_table(blob, table)
-
-    accessors = [
+    return [
         g.Accessor(
             bufferView=v_idx,
             componentType=g.UNSIGNED_INT,
@@ -134,7 +175,12 @@ def glb_bytes(
             max=[float(fid.max())],
         ),
     ]
-    primitive = g.Primitive(
+
+
+def _primitive(n_features: int) -> g.Primitive:
+    """The buildings' triangles over accessors 0-3; their ``n_features`` feature ids
+    (EXT_mesh_features) index the rows of property table 0."""
+    return g.Primitive(
         attributes=g.Attributes(POSITION=1, NORMAL=2, _FEATURE_ID_0=3),
         indices=0,
         material=0,
@@ -152,44 +198,6 @@ def glb_bytes(
             }
         },
     )
-    gltf = g.GLTF2(
-        asset=g.Asset(
-            version="2.0",
-            generator="twin-pipeline export",
-            extras={
-                "tile_id": tile_id,
-                "frame": "local ENU, glTF y-up: (x, y, z) = (east, up, -north), metres",
-                "origin": {"longitude": frame.lon, "latitude": frame.lat, "height": frame.h},
-                **extras,
-            },
-        ),
-        scene=0,
-        scenes=[g.Scene(nodes=[0])],
-        nodes=[g.Node(mesh=0, name=f"tile {tile_id}")],
-        meshes=[g.Mesh(primitives=[primitive], name="buildings")],
-        materials=[
-            g.Material(
-                name="building",
-                pbrMetallicRoughness=g.PbrMetallicRoughness(
-                    baseColorFactor=[0.85, 0.85, 0.82, 1.0], metallicFactor=0.0, roughnessFactor=0.9
-                ),
-            )
-        ],
-        accessors=accessors,
-        bufferViews=blob.views,
-        buffers=[g.Buffer(byteLength=0)],
-        extensionsUsed=["EXT_mesh_features", "EXT_structural_metadata"],
-        extensions={
-            "EXT_structural_metadata": {
-                "schema": schema(with_tiles=False),
-                "propertyTables": [ptable],
-            }
-        },
-    )
-    data = blob.bytes()
-    gltf.buffers[0].byteLength = len(data)
-    gltf.set_binary_blob(data)
-    return b"".join(gltf.save_to_bytes())
 
 
 def write_glb(path: Path, data: bytes) -> None:
