@@ -71,60 +71,71 @@ def gate(problem: PoseProblem, name: str, ref: Refined, use: NDArray, notes) -> 
         inliers=np.asarray(use, np.int64),
         notes=notes,
     )
+    why = _refusal(problem, name, ref, full, cost, rms, tilt, dh, hsd)
+    if why is not None:
+        return refused(name, *why, **kw)
+    return PoseEstimate(method=name, **kw)
+
+
+def _refusal(
+    problem: PoseProblem,
+    name: str,
+    ref: Refined,
+    full: NDArray,
+    cost: float,
+    rms: float,
+    tilt: float,
+    dh: float,
+    hsd: float | None,
+) -> tuple[str, str] | None:
+    """The first gate fit ``ref`` fails, as (reason, detail), or None. ``full``: its
+    covariance with the rotation's uncertainty considered, ``cost`` its chi-square; ``rms``
+    px, ``tilt``/``dh``/``hsd`` degrees."""
+    sig = problem.pixel_sigma_px
+    method = name.split("+")[0]
+    cov = full[:3, :3]
     if not ref.in_front:
-        return refused(name, "points behind the camera", "the solution puts points behind", **kw)
+        return "points behind the camera", "the solution puts points behind"
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
     # Geometry alone (unit variance factor): a bad fit is reported as such further down.
     geo = ref.covariance / ref.variance_factor
     sd0 = np.sqrt(np.clip(np.diag(geo[:3, :3]), 0, None))
     if not np.all(np.isfinite(cov)) or ref.condition > 1e14 or no_gain(problem, geo):
-        return refused(
-            name,
+        return (
             "degenerate geometry",
             f"the correspondences do not fix the position clearly better than GPS (sd ENU "
             f"{np.round(sd0, 2).tolist()} m, condition {ref.condition:.2g})",
-            **kw,
         )
     if rms > RMS_GATE_SIGMAS * sig * np.sqrt(2.0):
-        return refused(
-            name,
+        return (
             "poor fit",
             f"reprojection RMS {rms:.2f} px exceeds {RMS_GATE_SIGMAS:g} x the stated "
             f"{sig:g} px noise: wrong correspondences or a model that does not fit",
-            **kw,
         )
     if method == "pnp" and tilt > ANGLE_GATE_SIGMAS * problem.tilt_sigma_deg + 0.5:
-        return refused(
-            name,
+        return (
             "inconsistent with IMU tilt",
             f"tilt correction {tilt:.2f} deg vs IMU sigma {problem.tilt_sigma_deg:g} deg",
-            **kw,
         )
     if hsd is not None and abs(dh) > ANGLE_GATE_SIGMAS * problem.heading_sigma_deg + 3 * hsd:
-        return refused(
-            name,
+        return (
             "inconsistent with compass",
             f"heading correction {dh:.2f} deg vs compass sigma {problem.heading_sigma_deg:g} deg",
-            **kw,
         )
     if ref.dof > 0 and cost > chi2.ppf(1.0 - 1e-4, ref.dof):
-        return refused(
-            name,
+        return (
             "poor fit",
             f"fit cost {cost:.1f} exceeds the chi-square({ref.dof}) 1e-4 quantile: the "
             "correspondences disagree with each other or with the compass/IMU at the stated "
             "sigmas",
-            **kw,
         )
     if no_gain(problem, cov):
-        return refused(
-            name,
+        return (
             "sensor rotation too uncertain",
             f"with the stated compass/tilt sigmas ({problem.heading_sigma_deg:g} / "
             f"{problem.tilt_sigma_deg:g} deg) the {method} position is not clearly better than "
             f"GPS (sd ENU {np.round(sd, 2).tolist()} m); estimate the heading (4dof) or the "
             "rotation (pnp)",
-            **kw,
         )
     d = ref.C - problem.C_gps
     S = (
@@ -139,13 +150,11 @@ def gate(problem: PoseProblem, name: str, ref: Refined, use: NDArray, notes) -> 
     )
     m2 = float(d @ np.linalg.solve(S, d))
     if m2 > GPS_GATE_CHI2:
-        return refused(
-            name,
+        return (
             "inconsistent with GPS prior",
             f"correction {np.round(d, 2).tolist()} m is {np.sqrt(m2):.1f} sigma from the GPS fix",
-            **kw,
         )
-    return PoseEstimate(method=name, **kw)
+    return None
 
 
 def no_gain(problem: PoseProblem, cov: NDArray) -> bool:
