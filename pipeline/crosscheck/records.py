@@ -373,17 +373,7 @@ def read_records(path: str | Path, *, mapping: RecordsMapping, working_crs: str)
     path = Path(path)
     layer, info = inspect_records(path, mapping)
     target = _working_crs(working_crs)
-    driver = _driver_of(path)
-    try:
-        raw = pyogrio.read_dataframe(path, layer=layer, fid_as_index=True)
-    except Exception as exc:
-        raise InputIOError(f"cannot read layer {layer!r}: {exc}", path=path) from exc
-    if not isinstance(raw, gpd.GeoDataFrame) or raw.geometry.name not in raw.columns:
-        raise RecordsFormatError(
-            "the layer has no geometry column (expected building footprints)",
-            path=path,
-            field="geometry",
-        )
+    raw, driver = _read_layer(path, layer)
     driver = driver or info.get("driver")
     notes: list[str] = []
     n_read = len(raw)
@@ -397,40 +387,21 @@ def read_records(path: str | Path, *, mapping: RecordsMapping, working_crs: str)
         raw = raw.set_crs(src_crs)
     ids = _record_ids(raw, fields["id"], driver, raw.index.to_numpy())
     ids, n_dup = _unique_ids(ids.reset_index(drop=True))
-
-    heights = _series(raw, fields["height"])
-    levels_raw = _series(raw, fields["levels"])
-    h = parse_lengths(heights, max_value=mapping.max_height_m)
-    lv = parse_lengths(
-        levels_raw, max_value=mapping.max_height_m / mapping.storey_height_m, allow_units=False
-    )
-    from_levels = np.isnan(h.values) & np.isfinite(lv.values)
-    record_height = np.where(from_levels, lv.values * mapping.storey_height_m, h.values)
-    source = np.where(np.isfinite(h.values), "height", np.where(from_levels, "levels", None))
+    heights = _RecordHeights.of(raw, fields, mapping)
 
     geoms, n_repaired, n_empty, n_non_poly = _repair(raw.geometry.to_numpy())
     frame = gpd.GeoDataFrame(
         {
             "record_id": ids.to_numpy(str),
-            "record_height": record_height,
-            "height_source": pd.array(source, dtype="string"),
-            "levels": lv.values,
+            "record_height": heights.height,
+            "height_source": pd.array(heights.source, dtype="string"),
+            "levels": heights.levels.values,
         },
         geometry=gpd.GeoSeries(geoms, crs=src_crs),
     )
     frame = frame[~shapely.is_missing(geoms)].reset_index(drop=True)
-    try:
-        frame = frame.to_crs(target)
-    except Exception as exc:
-        raise CRSError(f"cannot reproject records to {working_crs}: {exc}", path=path) from exc
-    # reprojection may bend a valid ring into an invalid one (rare, near-degenerate rings)
-    bad = ~shapely.is_valid(frame.geometry.to_numpy())
-    if bad.any():
-        fixed, n2, _, _ = _repair(frame.geometry.to_numpy()[bad])
-        frame.loc[bad, "geometry"] = fixed
-        n_repaired += n2
-        frame = frame[~frame.geometry.isna()].reset_index(drop=True)
-
+    frame, n_repaired_after = _reproject(frame, target, working_crs, path)
+    h, lv = heights.parsed, heights.levels
     summary = RecordsInputSummary(
         path=str(path),
         layer=layer,
@@ -438,7 +409,7 @@ def read_records(path: str | Path, *, mapping: RecordsMapping, working_crs: str)
         source_crs=CRS.from_user_input(src_crs).to_string(),
         features_read=n_read,
         records_used=len(frame),
-        geometry_repaired=n_repaired,
+        geometry_repaired=n_repaired + n_repaired_after,
         geometry_dropped_empty=n_empty,
         geometry_dropped_not_polygon=n_non_poly,
         not_building_dropped=n_read - len(raw),
@@ -450,11 +421,74 @@ def read_records(path: str | Path, *, mapping: RecordsMapping, working_crs: str)
         height_out_of_range=h.out_of_range,
         levels_unparseable=lv.unparseable,
         levels_out_of_range=lv.out_of_range,
-        height_from_levels=int(from_levels.sum()),
+        height_from_levels=int(heights.from_levels.sum()),
         height_missing=int(frame["record_height"].isna().sum()),
         unparseable_examples=(h.examples + lv.examples)[:10],
     )
     return RecordSet(frame=frame, summary=summary, notes=notes)
+
+
+def _read_layer(path: Path, layer: str) -> tuple[gpd.GeoDataFrame, str | None]:
+    """The layer's features (index = OGR feature id) and the file's driver when its name
+    tells it."""
+    driver = _driver_of(path)
+    try:
+        raw = pyogrio.read_dataframe(path, layer=layer, fid_as_index=True)
+    except Exception as exc:
+        raise InputIOError(f"cannot read layer {layer!r}: {exc}", path=path) from exc
+    if not isinstance(raw, gpd.GeoDataFrame) or raw.geometry.name not in raw.columns:
+        raise RecordsFormatError(
+            "the layer has no geometry column (expected building footprints)",
+            path=path,
+            field="geometry",
+        )
+    return raw, driver
+
+
+@dataclass(frozen=True)
+class _RecordHeights:
+    """Each record's height (m): its height field where parseable, else its storeys times
+    the storey height (``from_levels``); ``source`` says which, None when neither."""
+
+    height: np.ndarray
+    source: np.ndarray
+    from_levels: np.ndarray
+    parsed: ParsedValues  # the height field
+    levels: ParsedValues  # the storeys field
+
+    @classmethod
+    def of(
+        cls, raw: gpd.GeoDataFrame, fields: dict[str, Any], mapping: RecordsMapping
+    ) -> _RecordHeights:
+        h = parse_lengths(_series(raw, fields["height"]), max_value=mapping.max_height_m)
+        lv = parse_lengths(
+            _series(raw, fields["levels"]),
+            max_value=mapping.max_height_m / mapping.storey_height_m,
+            allow_units=False,
+        )
+        from_levels = np.isnan(h.values) & np.isfinite(lv.values)
+        height = np.where(from_levels, lv.values * mapping.storey_height_m, h.values)
+        source = np.where(np.isfinite(h.values), "height", np.where(from_levels, "levels", None))
+        return cls(height, source, from_levels, h, lv)
+
+
+def _reproject(
+    frame: gpd.GeoDataFrame, target: CRS, working_crs: str, path: Path
+) -> tuple[gpd.GeoDataFrame, int]:
+    """The records in the working CRS, and how many geometries the reprojection made invalid
+    (repaired)."""
+    try:
+        frame = frame.to_crs(target)
+    except Exception as exc:
+        raise CRSError(f"cannot reproject records to {working_crs}: {exc}", path=path) from exc
+    # reprojection may bend a valid ring into an invalid one (rare, near-degenerate rings)
+    bad = ~shapely.is_valid(frame.geometry.to_numpy())
+    n_repaired = 0
+    if bad.any():
+        fixed, n_repaired, _, _ = _repair(frame.geometry.to_numpy()[bad])
+        frame.loc[bad, "geometry"] = fixed
+        frame = frame[~frame.geometry.isna()].reset_index(drop=True)
+    return frame, n_repaired
 
 
 def _working_crs(working_crs: str) -> CRS:
