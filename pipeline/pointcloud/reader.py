@@ -264,90 +264,132 @@ def scan_point_cloud(
         No CRS in the file and none stated, or an unparsable CRS.
     """
     path = Path(path)
-    reader = _open(path)
-    with reader:
-        header = reader.header
-        file_crs = _file_crs(header, path)
-        dims = set(header.point_format.dimension_names)
-        point_format = int(header.point_format.id)
-        version = str(header.version)
-        scales = np.asarray(header.scales, dtype=np.float64)
-        offsets = np.asarray(header.offsets, dtype=np.float64)
-        hmins = np.asarray(header.mins, dtype=np.float64)
-        hmaxs = np.asarray(header.maxs, dtype=np.float64)
-    for name, values in (("scale", scales), ("offset", offsets), ("min", hmins), ("max", hmaxs)):
-        if not np.all(np.isfinite(values)):
-            raise InputDataError(
-                f"header {name} is not finite ({values.tolist()}); expected finite x, y, z",
-                path=path,
-                field=f"header.{name}",
-            )
-    if file_crs is None and crs_override is None:
+    header = _Header.read(path)
+    if header.crs is None and crs_override is None:
         raise CRSError(
             "the file has no CRS (no WKT or GeoTIFF VLR) and the workflow states none; "
             "add the survey CRS to the workflow, e.g. `crs: EPSG:28992`",
             path=path,
             field="crs",
         )
-    if file_crs is not None:
-        crs, source = file_crs, "file"
+    if header.crs is not None:
+        crs, source = header.crs, "file"
     else:
         crs, source = _parse_override(crs_override), "workflow"  # type: ignore[arg-type]
     horizontal, vertical = _split_crs(crs)
-
-    slack = np.abs(scales) * _BOUNDS_SLACK_SCALES + 1e-9 * np.maximum(np.abs(hmaxs), 1.0)
-    counts = np.zeros(256, dtype=np.int64)
-    lo = np.full(3, np.inf)
-    hi = np.full(3, -np.inf)
-    rgb_max = max_returns = 0
-    n = 0
-    for chunk in iter_chunks(path, chunk_points=chunk_points):
-        xyz = (chunk.x, chunk.y, chunk.z)
-        for axis, (name, values) in enumerate(zip("xyz", xyz, strict=True)):
-            finite = np.isfinite(values)
-            if not finite.all():
-                first = n + int(np.argmin(finite))
-                raise InputDataError(
-                    f"point {first} has a NaN/non-finite {name} coordinate (stored as "
-                    f"{values[~finite][0]} or the int32 minimum); expected finite coordinates",
-                    path=path,
-                    field=name,
-                )
-            lo[axis] = min(lo[axis], float(values.min()))
-            hi[axis] = max(hi[axis], float(values.max()))
-        outside = (lo < hmins - slack) | (hi > hmaxs + slack)
-        if outside.any():
-            axis = int(np.argmax(outside))
-            name = "xyz"[axis]
-            raise InputDataError(
-                f"points reach {name} = [{lo[axis]:.3f}, {hi[axis]:.3f}] but the header bounds "
-                f"say [{hmins[axis]:.3f}, {hmaxs[axis]:.3f}]; the header disagrees with its "
-                "points (rewrite it, e.g. `las2las` or laspy `update_header()`)",
-                path=path,
-                field=f"header.{'min' if lo[axis] < hmins[axis] - slack[axis] else 'max'}_{name}",
-            )
-        counts += np.bincount(chunk.classification, minlength=256)
-        if chunk.rgb is not None and len(chunk):
-            rgb_max = max(rgb_max, int(chunk.rgb.max()))
-        if len(chunk):
-            max_returns = max(max_returns, int(chunk.number_of_returns.max()))
-        n += len(chunk)
-    if n == 0:
-        raise InputDataError("the file holds no points", path=path, field="point_count")
+    points = _PointStats.scan(path, header, chunk_points)
+    lo, hi = points.lo, points.hi
     return PointCloudFileInfo(
         path=str(path),
-        las_version=version,
-        point_format=point_format,
-        point_count=n,
+        las_version=header.version,
+        point_format=header.point_format,
+        point_count=points.n,
         bounds=(float(lo[0]), float(lo[1]), float(lo[2]), float(hi[0]), float(hi[1]), float(hi[2])),
         crs=horizontal.to_wkt(),
         crs_source=source,
         vertical_crs=vertical,
-        class_counts=tuple(int(c) for c in counts),
-        has_rgb_field={"red", "green", "blue"} <= dims,
-        rgb_max=rgb_max,
-        max_returns=max_returns,
+        class_counts=tuple(int(c) for c in points.class_counts),
+        has_rgb_field={"red", "green", "blue"} <= header.dims,
+        rgb_max=points.rgb_max,
+        max_returns=points.max_returns,
     )
+
+
+@dataclass(frozen=True)
+class _Header:
+    """What the scan needs of a LAS header, its numbers checked finite."""
+
+    crs: ProjCRS | None  # the file's own
+    dims: set[str]
+    point_format: int
+    version: str
+    scales: np.ndarray
+    mins: np.ndarray
+    maxs: np.ndarray
+
+    @classmethod
+    def read(cls, path: Path) -> _Header:
+        with _open(path) as reader:
+            header = reader.header
+            out = cls(
+                _file_crs(header, path),
+                set(header.point_format.dimension_names),
+                int(header.point_format.id),
+                str(header.version),
+                np.asarray(header.scales, dtype=np.float64),
+                np.asarray(header.mins, dtype=np.float64),
+                np.asarray(header.maxs, dtype=np.float64),
+            )
+            offsets = np.asarray(header.offsets, dtype=np.float64)
+        for name, values in (
+            ("scale", out.scales), ("offset", offsets), ("min", out.mins), ("max", out.maxs),
+        ):  # fmt: skip
+            if not np.all(np.isfinite(values)):
+                raise InputDataError(
+                    f"header {name} is not finite ({values.tolist()}); expected finite x, y, z",
+                    path=path,
+                    field=f"header.{name}",
+                )
+        return out
+
+
+@dataclass(frozen=True)
+class _PointStats:
+    """One streaming pass over a file's points: count, bounds, classes, colour and return
+    maxima, with every coordinate checked finite and inside the header's bounds."""
+
+    n: int
+    lo: np.ndarray
+    hi: np.ndarray
+    class_counts: np.ndarray
+    rgb_max: int
+    max_returns: int
+
+    @classmethod
+    def scan(cls, path: Path, header: _Header, chunk_points: int) -> _PointStats:
+        hmins, hmaxs = header.mins, header.maxs
+        slack = np.abs(header.scales) * _BOUNDS_SLACK_SCALES + 1e-9 * np.maximum(np.abs(hmaxs), 1.0)
+        counts = np.zeros(256, dtype=np.int64)
+        lo = np.full(3, np.inf)
+        hi = np.full(3, -np.inf)
+        rgb_max = max_returns = 0
+        n = 0
+        for chunk in iter_chunks(path, chunk_points=chunk_points):
+            xyz = (chunk.x, chunk.y, chunk.z)
+            for axis, (name, values) in enumerate(zip("xyz", xyz, strict=True)):
+                finite = np.isfinite(values)
+                if not finite.all():
+                    first = n + int(np.argmin(finite))
+                    raise InputDataError(
+                        f"point {first} has a NaN/non-finite {name} coordinate (stored as "
+                        f"{values[~finite][0]} or the int32 minimum); expected finite "
+                        "coordinates",
+                        path=path,
+                        field=name,
+                    )
+                lo[axis] = min(lo[axis], float(values.min()))
+                hi[axis] = max(hi[axis], float(values.max()))
+            outside = (lo < hmins - slack) | (hi > hmaxs + slack)
+            if outside.any():
+                axis = int(np.argmax(outside))
+                name = "xyz"[axis]
+                side = "min" if lo[axis] < hmins[axis] - slack[axis] else "max"
+                raise InputDataError(
+                    f"points reach {name} = [{lo[axis]:.3f}, {hi[axis]:.3f}] but the header "
+                    f"bounds say [{hmins[axis]:.3f}, {hmaxs[axis]:.3f}]; the header disagrees "
+                    "with its points (rewrite it, e.g. `las2las` or laspy `update_header()`)",
+                    path=path,
+                    field=f"header.{side}_{name}",
+                )
+            counts += np.bincount(chunk.classification, minlength=256)
+            if chunk.rgb is not None and len(chunk):
+                rgb_max = max(rgb_max, int(chunk.rgb.max()))
+            if len(chunk):
+                max_returns = max(max_returns, int(chunk.number_of_returns.max()))
+            n += len(chunk)
+        if n == 0:
+            raise InputDataError("the file holds no points", path=path, field="point_count")
+        return cls(n, lo, hi, counts, rgb_max, max_returns)
 
 
 def expand_point_cloud_paths(paths: Sequence[str | Path]) -> list[Path]:
