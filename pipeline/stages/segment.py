@@ -40,6 +40,8 @@ from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 from pipeline.segmentation import check_model, footprints_from_mask, segment_window, select_model
 from pipeline.segmentation import segment as _segment
+from pipeline.segmentation.card import ModelCard
+from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.seams import resolve_seams
 from pipeline.segmentation.segment import COLUMNS, empty_footprints
 from pipeline.segmentation.session import default_threads
@@ -125,18 +127,7 @@ def segment_tile(
     lib = stage.library_params()
     pwin, cwin = Window(*padded), Window(*core)
     card, session = select_model(survey_layers(rasters), stage.model, params=lib)
-    # segment_window reads the DSM only for a dsm_slope channel and NIR only for a nir channel
-    # or the NDVI gate: skip decoding them otherwise (the DSM is a third of the window's bytes)
-    skip = set()
-    if "dsm_slope" not in card.channel_names:
-        skip.add("dsm")
-    if "nir" not in card.channel_names and lib.ndvi_max is None:
-        skip.add("nir")
-    if lib.multi_return_max is None:
-        skip.add("multi_return")
-    if not lib.planar_test_on(rule=card.kind == "rule" or lib.fusion == "rule"):
-        skip.add("plane_residual")
-    wanted = set(rasters) - skip
+    wanted = set(rasters) - _unread_layers(card, lib)
     lap("load_model")
     with rasterio.Env(**GDAL_ENV):
         arrays = {
@@ -170,11 +161,39 @@ def segment_tile(
     )
     write_bytes_atomic(footprints_path, text.encode())
     lap("write_footprints")
+    _write_probability_core(prob, pwin, cwin, wg, (probability_path, *overview_paths))
+    lap("write_probability")
+    # the tile reports every footprint of its window; it owns those with the centroid inside
+    owned = int(frame["owned"].sum()) if "owned" in frame else 0
+    return {"buildings": owned, "model": card.source}
+
+
+def _unread_layers(card: ModelCard, lib: SegmentParams) -> set[str]:
+    """The survey layers a tile need not decode for this model and these gates."""
+    # segment_window reads the DSM only for a dsm_slope channel and NIR only for a nir channel
+    # or the NDVI gate: skip decoding them otherwise (the DSM is a third of the window's bytes)
+    skip = set()
+    if "dsm_slope" not in card.channel_names:
+        skip.add("dsm")
+    if "nir" not in card.channel_names and lib.ndvi_max is None:
+        skip.add("nir")
+    if lib.multi_return_max is None:
+        skip.add("multi_return")
+    if not lib.planar_test_on(rule=card.kind == "rule" or lib.fusion == "rule"):
+        skip.add("plane_residual")
+    return skip
+
+
+def _write_probability_core(
+    prob: np.ndarray, pwin: Window, cwin: Window, wg: WorkingGrid, paths: Sequence[str]
+) -> None:
+    """The tile core's probability (uint8) to ``paths[0]`` and its halvings (overview
+    levels 1, 2, ...) to the rest, as work GeoTIFFs on the working grid."""
     r0, c0 = int(cwin.row_off - pwin.row_off), int(cwin.col_off - pwin.col_off)
     core_prob = prob[r0 : r0 + int(cwin.height), c0 : c0 + int(cwin.width)]
     level = quantise_probability(core_prob)[None]
     transform = window_transform(cwin, wg.transform)
-    for k, path in enumerate((probability_path, *overview_paths)):
+    for k, path in enumerate(paths):
         if k:
             level = halve_probability(level)
             transform = transform * Affine.scale(2.0)
@@ -188,10 +207,6 @@ def segment_tile(
             compression="zstd",
             compression_level=1,
         )
-    lap("write_probability")
-    # the tile reports every footprint of its window; it owns those with the centroid inside
-    owned = int(frame["owned"].sum()) if "owned" in frame else 0
-    return {"buildings": owned, "model": card.source}
 
 
 def segment_merge(
@@ -303,6 +318,19 @@ def probability_cog(
     return {}
 
 
+def _layer_gates(stage: SegmentStageParams, rasters: Collection[str]) -> list[str]:
+    """The gates whose layers this survey has (tells a user the NIR or lidar cue was used)."""
+    return [
+        name
+        for name, layer, on in (
+            ("ndvi", "nir", stage.ndvi_max is not None),
+            ("split-pulse", "multi_return", stage.multi_return_max is not None),
+            ("planar-roof", "plane_residual", stage.planar_seed_max_m is not None),
+        )
+        if on and layer in rasters
+    ]
+
+
 class SegmentStage:
     """Working-grid rasters -> building footprints (role ``buildings``), probability COG."""
 
@@ -411,19 +439,9 @@ class SegmentStage:
                 + tuple(ctx.out_dir / o for t in tiles for o in ovrs[t.id]),
             ),
         ]
-        # the gates whose layers this survey has (tells a user the NIR or lidar cue was used)
-        layer_gates = [
-            name
-            for name, layer, on in (
-                ("ndvi", "nir", stage.ndvi_max is not None),
-                ("split-pulse", "multi_return", stage.multi_return_max is not None),
-                ("planar-roof", "plane_residual", stage.planar_seed_max_m is not None),
-            )
-            if on and layer in rasters
-        ]
         summary = dict(results[0].payload.get("summary", {}))
         summary["model"] = card.source  # every tile's: the survey's layers choose it
-        summary["layer_gates"] = ", ".join(layer_gates) or "none"
+        summary["layer_gates"] = ", ".join(_layer_gates(stage, rasters)) or "none"
         return StageOutput(
             artifacts={"buildings": OUTPUT, "building_probability": PROBABILITY}, summary=summary
         )
