@@ -26,6 +26,32 @@ from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.roofs import edge_steps, parapet_rims, ridge_pairs, roof_forms
 
 
+def _chroma_distance(
+    f: np.ndarray,
+    pairs: np.ndarray,
+    pitched: np.ndarray | None,
+    shadow: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None,
+) -> np.ndarray:
+    """Per touching pair, the distance of the parts' sunlit chromaticities ``f`` (n, 3); for
+    a flat part in the cast shadow of its flat neighbour, the smaller of that and the
+    distance once the shadow's tint is removed (see :func:`merge_same_material`)."""
+    a, b = pairs[:, 0], pairs[:, 1]
+    dist = np.linalg.norm(f[a] - f[b], axis=1)
+    if shadow is None or pitched is None:
+        return dist
+    tint, bright, z, ratio_max = shadow
+    a_dark = bright[a] < bright[b]
+    lo, hi = np.where(a_dark, a, b), np.where(a_dark, b, a)
+    cast = (pitched[lo] == 0) & (pitched[hi] == 0)
+    cast &= (bright[lo] < ratio_max * bright[hi]) & (z[lo] < z[hi])
+    if cast.any():
+        lit = f[lo[cast]] * np.exp(-np.array([tint[0], 0.0, tint[1]]))
+        lit /= np.maximum(lit.sum(1, keepdims=True), 1e-9)
+        d_lit = np.linalg.norm(lit - f[hi[cast]], axis=1)
+        dist[cast] = np.minimum(dist[cast], d_lit)
+    return dist
+
+
 def merge_same_material(
     labels: np.ndarray,
     rgb: np.ndarray,
@@ -93,19 +119,7 @@ def merge_same_material(
         return labels
     f = sunlit_chroma(labels, rgb, units)
     a, b = pairs[:, 0], pairs[:, 1]
-    dist = np.linalg.norm(f[a] - f[b], axis=1)
-    if shadow is not None and pitched is not None:
-        tint, bright, z, ratio_max = shadow
-        a_dark = bright[a] < bright[b]
-        lo, hi = np.where(a_dark, a, b), np.where(a_dark, b, a)
-        cast = (pitched[lo] == 0) & (pitched[hi] == 0)
-        cast &= (bright[lo] < ratio_max * bright[hi]) & (z[lo] < z[hi])
-        if cast.any():
-            lit = f[lo[cast]] * np.exp(-np.array([tint[0], 0.0, tint[1]]))
-            lit /= np.maximum(lit.sum(1, keepdims=True), 1e-9)
-            d_lit = np.linalg.norm(lit - f[hi[cast]], axis=1)
-            dist[cast] = np.minimum(dist[cast], d_lit)
-    same = dist < chroma_max
+    same = _chroma_distance(f, pairs, pitched, shadow) < chroma_max
     if pitched is not None:
         same &= (pitched[a] == pitched[b]) | (pitched[a] < 0) | (pitched[b] < 0)
         if tilt is not None and tilt_max is not None:
