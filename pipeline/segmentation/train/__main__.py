@@ -70,7 +70,7 @@ def _iou(model: nn.Module, scenes: list[Scene], norm, size: int) -> dict[str, fl
     return {"pixel_iou": inter / max(union, 1)}
 
 
-def main(argv: list[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--name", required=True)
     ap.add_argument("--version", default="1.0.0")
@@ -91,30 +91,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=Path("/tmp/twin-train-cache"))
     ap.add_argument("--out", type=Path, default=Path(__file__).parents[2] / "models")
-    a = ap.parse_args(argv)
+    return ap
 
-    def seeds(spec: str) -> list[int]:
-        out: list[int] = []
-        for part in spec.split(","):
-            lo, _, hi = part.partition("-")
-            out += list(range(int(lo), int(hi or lo) + 1))
-        return out
 
-    torch.manual_seed(a.seed)
-    torch.set_num_threads(a.threads)
-    rng = np.random.default_rng(a.seed)
-    names = a.channels.split(",")
-    norm = (
-        np.array([NORMS[n][0] for n in names], np.float32)[:, None, None],
-        np.array([NORMS[n][1] for n in names], np.float32)[:, None, None],
-    )
-    t0 = time.perf_counter()
-    train_seeds, val_seeds = seeds(a.train_seeds), seeds(a.val_seeds)
-    train = [make_scene(s, a.cache, names, a.gsd_m, extent_m=a.extent_m) for s in train_seeds]
-    val = [make_scene(s, a.cache, names, a.gsd_m, extent_m=a.extent_m) for s in val_seeds]
-    print(f"data: {len(train)} train / {len(val)} val scenes, {time.perf_counter() - t0:.0f} s")
+def _seeds(spec: str) -> list[int]:
+    """``"1000-1039,1900"`` -> the seeds it names."""
+    out: list[int] = []
+    for part in spec.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out
 
-    model = UNet(len(names), len(CLASSES), a.width)
+
+def _train(
+    model: nn.Module,
+    train: list[Scene],
+    val: list[Scene],
+    norm: tuple[np.ndarray, np.ndarray],
+    a: argparse.Namespace,
+    rng: np.random.Generator,
+) -> list[float]:
+    """Train ``model`` in place (AdamW, one-cycle schedule, class- and wall-weighted cross
+    entropy on fresh random patches each epoch); the validation pixel IoU after each epoch."""
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     steps = a.epochs * (a.patches // a.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=a.lr, total_steps=steps)
@@ -147,12 +145,15 @@ def main(argv: list[str] | None = None) -> int:
             f"val pixel IoU {m['pixel_iou']:.4f} ({time.perf_counter() - te:.0f} s)",
             flush=True,
         )
+    return history
 
+
+def _export_onnx(model: nn.Module, onnx_path: Path, n_channels: int) -> None:
+    """The model as ONNX (opset 17, any batch and spatial size), written atomically."""
     model.eval()
-    a.out.mkdir(parents=True, exist_ok=True)
-    onnx_path = a.out / f"{a.name}.onnx"
+    onnx_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = onnx_path.with_name(onnx_path.name + ".tmp")
-    dummy = torch.zeros(1, len(names), 256, 256)
+    dummy = torch.zeros(1, n_channels, 256, 256)
     torch.onnx.export(
         model,
         (dummy,),
@@ -164,6 +165,28 @@ def main(argv: list[str] | None = None) -> int:
         dynamo=False,
     )
     tmp.replace(onnx_path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    torch.manual_seed(a.seed)
+    torch.set_num_threads(a.threads)
+    rng = np.random.default_rng(a.seed)
+    names = a.channels.split(",")
+    norm = (
+        np.array([NORMS[n][0] for n in names], np.float32)[:, None, None],
+        np.array([NORMS[n][1] for n in names], np.float32)[:, None, None],
+    )
+    t0 = time.perf_counter()
+    train_seeds, val_seeds = _seeds(a.train_seeds), _seeds(a.val_seeds)
+    train = [make_scene(s, a.cache, names, a.gsd_m, extent_m=a.extent_m) for s in train_seeds]
+    val = [make_scene(s, a.cache, names, a.gsd_m, extent_m=a.extent_m) for s in val_seeds]
+    print(f"data: {len(train)} train / {len(val)} val scenes, {time.perf_counter() - t0:.0f} s")
+
+    model = UNet(len(names), len(CLASSES), a.width)
+    history = _train(model, train, val, norm, a, rng)
+    onnx_path = a.out / f"{a.name}.onnx"
+    _export_onnx(model, onnx_path, len(names))
     card = ModelCard(
         name=a.name,
         version=a.version,
