@@ -11,7 +11,6 @@ ellipsoidal h) is in ``asset.extras``.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -20,7 +19,6 @@ import pygltflib as g
 from pipeline.export.enu import TileFrame, gltf_from_enu
 from pipeline.export.mesh import TileMesh
 from pipeline.export.metadata import BUILDING_PROPERTIES, schema
-from pipeline.io.atomic import write_bytes_atomic
 
 _NUMPY = {"FLOAT32": np.float32, "FLOAT64": np.float64, "UINT32": np.uint32}
 
@@ -198,8 +196,3 @@ def _primitive(n_features: int) -> g.Primitive:
             }
         },
     )
-
-
-def write_glb(path: Path, data: bytes) -> None:
-    """Write GLB bytes atomically."""
-    write_bytes_atomic(path, data)
