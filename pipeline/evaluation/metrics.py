@@ -77,18 +77,21 @@ def boundary_distances(
     return np.concatenate(out) if out else np.array([])
 
 
+def _rasterise(geoms: np.ndarray, shape: tuple[int, ...], transform: Affine) -> np.ndarray:
+    """Bool mask of the cells whose centre lies in any of ``geoms``."""
+    if not len(geoms):
+        return np.zeros(shape, bool)
+    return rasterio.features.rasterize(
+        ((g, 1) for g in geoms), out_shape=shape, transform=transform, dtype="uint8"
+    ).astype(bool)
+
+
 def pixel_scores(
     pred: np.ndarray, truth_mask: np.ndarray, transform: Affine, valid: np.ndarray | None
 ) -> PixelMetrics:
     """Pixel IoU of predicted polygons rasterised on the grid of ``truth_mask``."""
     shape = truth_mask.shape
-    pm = (
-        rasterio.features.rasterize(
-            ((g, 1) for g in pred), out_shape=shape, transform=transform, dtype="uint8"
-        ).astype(bool)
-        if len(pred)
-        else np.zeros(shape, bool)
-    )
+    pm = _rasterise(pred, shape, transform)
     tm = truth_mask
     if valid is not None:
         pm, tm = pm & valid, tm & valid
@@ -246,14 +249,7 @@ def _pixel_metrics(
         bounds = tuple(shapely.total_bounds(allg)) if len(allg) else (0, 0, 1, 1)
         tt, shape = _grid(bounds, gsd_m)
         vm = None
-    tmask = (
-        rasterio.features.rasterize(
-            ((g, 1) for g in truth), out_shape=shape, transform=tt, dtype="uint8"
-        ).astype(bool)
-        if len(truth)
-        else np.zeros(shape, bool)
-    )
-    return pixel_scores(pred, tmask, tt, vm)
+    return pixel_scores(pred, _rasterise(truth, shape, tt), tt, vm)
 
 
 def _large_buildings(
