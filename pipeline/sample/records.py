@@ -139,11 +139,11 @@ def _building_records(
     kind_of: dict[int, str],
     partner: dict[int, int],
     rng: np.random.Generator,
-    raw: _Raw,
-    disc: list[dict[str, Any]],
-) -> None:
-    """Append each building's record(s), as its kind makes them, to ``raw`` (``missing``
-    ones only to ``disc``)."""
+) -> tuple[_Raw, list[dict[str, Any]]]:
+    """Each building's record(s) as its kind makes them, with their discrepancy entries,
+    and the entries of the ``missing`` buildings (no record)."""
+    raw: _Raw = []
+    disc: list[dict[str, Any]] = []
     buildings = scene.buildings
     for idx, b in enumerate(buildings):
         kind = kind_of.get(idx)
@@ -185,24 +185,24 @@ def _building_records(
         else:
             rh, rl = _height_attr(h, storeys, rng, True)
             raw.append((Record(geom, rh, rl), None))
+    return raw, disc
 
 
 def _demolished_records(
-    scene: Scene, heights: dict[int, float], rng: np.random.Generator, raw: _Raw
-) -> None:
-    """Append records of buildings that are gone: empty lots clear of buildings and roads."""
-    polys = [b.footprint.polygon for b in scene.buildings]
+    scene: Scene, polys: list[Polygon], heights: dict[int, float], rng: np.random.Generator
+) -> _Raw:
+    """Records of buildings that are gone: empty lots clear of the buildings (``polys``) and
+    the roads."""
     blocked = shapely.union_all(
         [p.buffer(3.0) for p in polys]
         + [r.polygon(scene.coverage.polygon, 2.0) for r in scene.roads]
     )
-    n_demolished = max(1, round(0.03 * len(polys)))
-    for lot in _free_lots(scene, rng, n_demolished, blocked):
+    raw: _Raw = []
+    for lot in _free_lots(scene, rng, max(1, round(0.03 * len(polys))), blocked):
         rec_h = round(float(rng.uniform(3.5, 12.0)), 1)
-        lot = shapely.orient_polygons(lot)
-        raw.append(
-            (Record(lot, rec_h, None), _entry(heights, "demolished", [], record_height=rec_h))
-        )
+        e = _entry(heights, "demolished", [], record_height=rec_h)
+        raw.append((Record(shapely.orient_polygons(lot), rec_h, None), e))
+    return raw
 
 
 def make_records(
@@ -221,11 +221,10 @@ def make_records(
         ``records`` as (record_id, Record) sorted by id; ``discrepancies`` entries as
         documented in docs/sample.md (offsets in survey CRS metres).
     """
-    kind_of, partner = _assign_kinds([b.footprint.polygon for b in scene.buildings], rng)
-    raw: _Raw = []
-    disc: list[dict[str, Any]] = []
-    _building_records(scene, heights, kind_of, partner, rng, raw, disc)
-    _demolished_records(scene, heights, rng, raw)
+    polys = [b.footprint.polygon for b in scene.buildings]
+    kind_of, partner = _assign_kinds(polys, rng)
+    raw, disc = _building_records(scene, heights, kind_of, partner, rng)
+    raw += _demolished_records(scene, polys, heights, rng)
     # record ids in random order, so that they say nothing of the kind or the building
     ids = rng.permutation(len(raw))
     records: list[tuple[str, Record]] = []
