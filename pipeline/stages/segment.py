@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,7 @@ from rasterio.windows import transform as window_transform
 
 from pipeline.config import SegmentStageParams, Workflow
 from pipeline.constants import WORK_DIR
-from pipeline.grid import WorkingGrid, make_tiles, window_tuple
+from pipeline.grid import Tile, WorkingGrid, make_tiles, window_tuple
 from pipeline.io.atomic import write_bytes_atomic
 from pipeline.io.cog import GDAL_ENV, mosaic_to_cog, write_geotiff
 from pipeline.io.overviews import level_sizes
@@ -331,6 +332,110 @@ def _layer_gates(stage: SegmentStageParams, rasters: Collection[str]) -> list[st
     ]
 
 
+@dataclass(frozen=True)
+class _TileOutputs:
+    """One tile task's files, relative to the run folder."""
+
+    footprints: str
+    probability: str
+    #: The probability core's pyramid levels 1..n (halved each level), for the COG's overviews.
+    overviews: tuple[str, ...]
+
+    @classmethod
+    def of(cls, tile: Tile, levels: int) -> _TileOutputs:
+        base = f"{WORK_DIR}/segment/probability/{tile.id}"
+        return cls(
+            footprints=f"{WORK_DIR}/segment/{tile.id}.geojson",
+            probability=f"{base}.tif",
+            overviews=tuple(f"{base}.ovr{k}.tif" for k in range(1, levels + 1)),
+        )
+
+
+def _tile_task(
+    ctx: StageContext, rasters: Mapping[str, str], tile: Tile, out: _TileOutputs
+) -> TaskSpec:
+    """Segment one padded tile window (:func:`segment_tile`)."""
+    grid = ctx.survey.grid
+    return TaskSpec(
+        name=f"tile-{tile.id}",
+        func=segment_tile,
+        kwargs={
+            "rasters": rasters,
+            "grid": grid.to_dict(),
+            "padded": window_tuple(tile.padded),
+            "core": window_tuple(tile.core),
+            "params": ctx.workflow.stages.segment.model_dump(mode="json"),
+            "footprints_path": str(ctx.out_dir / out.footprints),
+            "probability_path": str(ctx.out_dir / out.probability),
+            "overview_paths": [str(ctx.out_dir / o) for o in out.overviews],
+        },
+        outputs=(out.footprints, out.probability, *out.overviews),
+        inputs=tuple(Path(p) for p in rasters.values()),
+        params={
+            "padded": window_tuple(tile.padded),
+            "core": window_tuple(tile.core),
+            "grid": grid.to_dict(),
+        },
+    )
+
+
+def _merge_task(
+    ctx: StageContext, tiles: Sequence[Tile], outputs: Sequence[_TileOutputs]
+) -> TaskSpec:
+    """Stitch the tiles' footprints along their cores into the buildings layer
+    (:func:`segment_merge`)."""
+    grid = ctx.survey.grid
+    stage = ctx.workflow.stages.segment
+    footprints = [ctx.out_dir / out.footprints for out in outputs]
+    return TaskSpec(
+        name="merge",
+        func=segment_merge,
+        kwargs={
+            "tiles": [str(f) for f in footprints],
+            "cores": [t.core_bounds(grid) for t in tiles],
+            "windows": [t.padded_bounds(grid) for t in tiles],
+            "crs_wkt": grid.crs,
+            "out_path": str(ctx.out_dir / OUTPUT),
+            "min_area_m2": stage.min_area_m2,
+            # the regularisation moves each wall up to this: the gaps it opens
+            "wall_gap_m": stage.regularise_tolerance_m,
+        },
+        outputs=(OUTPUT,),
+        inputs=tuple(footprints),
+    )
+
+
+def _probability_task(
+    ctx: StageContext, tiles: Sequence[Tile], outputs: Sequence[_TileOutputs], levels: int
+) -> TaskSpec:
+    """Mosaic the tiles' probability cores and their ``levels`` overview levels into the COG
+    (:func:`probability_cog`)."""
+    pyramids = [pyramid_windows(window_tuple(t.core), levels) for t in tiles]
+    return TaskSpec(
+        name="probability",
+        func=probability_cog,
+        kwargs={
+            "chunks": [
+                (str(ctx.out_dir / out.probability), window_tuple(t.core))
+                for t, out in zip(tiles, outputs, strict=True)
+            ],
+            "grid": ctx.survey.grid.to_dict(),
+            "out_path": str(ctx.out_dir / PROBABILITY),
+            "overview_chunks": [
+                [
+                    (str(ctx.out_dir / out.overviews[k]), windows[k])
+                    for out, windows in zip(outputs, pyramids, strict=True)
+                ]
+                for k in range(levels)
+            ]
+            or None,
+        },
+        outputs=(PROBABILITY,),
+        inputs=tuple(ctx.out_dir / out.probability for out in outputs)
+        + tuple(ctx.out_dir / o for out in outputs for o in out.overviews),
+    )
+
+
 class SegmentStage:
     """Working-grid rasters -> building footprints (role ``buildings``), probability COG."""
 
@@ -352,92 +457,23 @@ class SegmentStage:
     def plan(self, ctx: StageContext) -> StagePlan:
         grid = ctx.survey.grid
         stage = ctx.workflow.stages.segment
-        params = stage.model_dump(mode="json")
         rasters = {
             r: str(ctx.path(r))
             for r in ("ortho", "nir", "ndsm", "dsm", "multi_return", "plane_residual")
             if r in ctx.artifacts
         }
         card = check_model(survey_layers(rasters), stage.model, params=stage.library_params())
-        overlap = max(stage.overlap_m, ctx.workflow.tiling.overlap_m)
-        tile_size = segment_tile_size_m(ctx.workflow.tiling.tile_size_m, stage.min_tile_m)
-        tiles = make_tiles(grid, tile_size_m=tile_size, overlap_m=overlap)
-        feet = {t.id: f"{WORK_DIR}/segment/{t.id}.geojson" for t in tiles}
-        probs = {t.id: f"{WORK_DIR}/segment/probability/{t.id}.tif" for t in tiles}
+        tiles = make_tiles(
+            grid,
+            tile_size_m=segment_tile_size_m(ctx.workflow.tiling.tile_size_m, stage.min_tile_m),
+            overlap_m=max(stage.overlap_m, ctx.workflow.tiling.overlap_m),
+        )
         levels = pyramid_levels(grid, [window_tuple(t.core) for t in tiles])
-        ovrs = {
-            t.id: [
-                f"{WORK_DIR}/segment/probability/{t.id}.ovr{k}.tif" for k in range(1, levels + 1)
-            ]
-            for t in tiles
-        }
-        inputs = tuple(Path(p) for p in rasters.values())
-        yield [
-            TaskSpec(
-                name=f"tile-{t.id}",
-                func=segment_tile,
-                kwargs={
-                    "rasters": rasters,
-                    "grid": grid.to_dict(),
-                    "padded": window_tuple(t.padded),
-                    "core": window_tuple(t.core),
-                    "params": params,
-                    "footprints_path": str(ctx.out_dir / feet[t.id]),
-                    "probability_path": str(ctx.out_dir / probs[t.id]),
-                    "overview_paths": [str(ctx.out_dir / o) for o in ovrs[t.id]],
-                },
-                outputs=(feet[t.id], probs[t.id], *ovrs[t.id]),
-                inputs=inputs,
-                params={
-                    "padded": window_tuple(t.padded),
-                    "core": window_tuple(t.core),
-                    "grid": grid.to_dict(),
-                },
-            )
-            for t in tiles
-        ]
+        outputs = [_TileOutputs.of(t, levels) for t in tiles]
+        yield [_tile_task(ctx, rasters, t, out) for t, out in zip(tiles, outputs, strict=True)]
         results = yield [
-            TaskSpec(
-                name="merge",
-                func=segment_merge,
-                kwargs={
-                    "tiles": [str(ctx.out_dir / f) for f in feet.values()],
-                    "cores": [t.core_bounds(grid) for t in tiles],
-                    "windows": [t.padded_bounds(grid) for t in tiles],
-                    "crs_wkt": grid.crs,
-                    "out_path": str(ctx.out_dir / OUTPUT),
-                    "min_area_m2": stage.min_area_m2,
-                    # the regularisation moves each wall up to this: the gaps it opens
-                    "wall_gap_m": stage.regularise_tolerance_m,
-                },
-                outputs=(OUTPUT,),
-                inputs=tuple(ctx.out_dir / f for f in feet.values()),
-            ),
-            TaskSpec(
-                name="probability",
-                func=probability_cog,
-                kwargs={
-                    "chunks": [
-                        (str(ctx.out_dir / probs[t.id]), window_tuple(t.core)) for t in tiles
-                    ],
-                    "grid": grid.to_dict(),
-                    "out_path": str(ctx.out_dir / PROBABILITY),
-                    "overview_chunks": [
-                        [
-                            (
-                                str(ctx.out_dir / ovrs[t.id][k]),
-                                pyramid_windows(window_tuple(t.core), levels)[k],
-                            )
-                            for t in tiles
-                        ]
-                        for k in range(levels)
-                    ]
-                    or None,
-                },
-                outputs=(PROBABILITY,),
-                inputs=tuple(ctx.out_dir / p for p in probs.values())
-                + tuple(ctx.out_dir / o for t in tiles for o in ovrs[t.id]),
-            ),
+            _merge_task(ctx, tiles, outputs),
+            _probability_task(ctx, tiles, outputs, levels),
         ]
         summary = dict(results[0].payload.get("summary", {}))
         summary["model"] = card.source  # every tile's: the survey's layers choose it
