@@ -21,7 +21,7 @@ fewer than 6 points: a few cm inside roof facets, tens of cm in tree crowns).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +35,10 @@ from rasterio.windows import transform as window_transform
 from pipeline.config import Workflow
 from pipeline.constants import ELEVATION_NODATA, WORK_DIR
 from pipeline.errors import InputIOError
-from pipeline.grid import WorkingGrid, make_tiles, window_tuple
+from pipeline.grid import Tile, WorkingGrid, make_tiles, window_tuple
 from pipeline.io.cog import GDAL_ENV, mosaic_to_cog, write_geotiff
 from pipeline.io.raster import RasterInfo
+from pipeline.pointcloud import PointCloudSurvey
 from pipeline.runner.stage import StageContext, StageOutput, StagePlan
 from pipeline.runner.tasks import TaskSpec
 from pipeline.stages.ingest_pointcloud import (
@@ -257,6 +258,103 @@ def _source_doc(info: RasterInfo) -> dict[str, Any]:
     }
 
 
+def _chunk_raster(layer: str, chunk_id: str) -> str:
+    """One chunk's GeoTIFF of a layer, relative to the run folder."""
+    return f"{WORK_DIR}/ingest/{layer}/{chunk_id}.tif"
+
+
+def _bin_tasks(ctx: StageContext, pc: PointCloudSurvey, chunks: Sequence[Tile]) -> list[TaskSpec]:
+    """One task per point-cloud file: its points binned into every chunk's padded window
+    (:func:`bin_point_cloud`), spilled to disk so each chunk reads only its own points."""
+    grid_doc = ctx.survey.grid.to_dict()
+    windows = [window_tuple(c.padded) for c in chunks]
+    return [
+        TaskSpec(
+            name=f"bin-{Path(bin_folder(f.path)).name}",
+            func=bin_point_cloud,
+            kwargs={
+                "survey": single_file(pc, i),
+                "grid": grid_doc,
+                "windows": windows,
+                "work_dir": str(ctx.out_dir / bin_folder(f.path)),
+            },
+            outputs=tuple(
+                f"{bin_folder(f.path)}/{spill_name(k, len(windows))}" for k in range(len(windows))
+            ),
+            inputs=(Path(f.path),),
+            params={"grid": grid_doc, "windows": windows, "crs": pc.crs},
+        )
+        for i, f in enumerate(pc.files)
+    ]
+
+
+def _chunk_tasks(ctx: StageContext, chunks: Sequence[Tile]) -> list[TaskSpec]:
+    """One task per chunk core: every layer warped (rasters) or gridded (points) onto the
+    working grid (:func:`ingest_chunk`)."""
+    survey: Survey = ctx.survey
+    pc, pc_params = survey.point_cloud, survey.point_cloud_params
+    grid_doc = survey.grid.to_dict()
+    sources = {role: _source_doc(info) for role, info in survey.rasters.items()}
+    source_paths = tuple(info.path for info in survey.rasters.values())
+    specs = []
+    for k, c in enumerate(chunks):
+        win = window_tuple(c.core)
+        kwargs: dict[str, Any] = {
+            "sources": sources,
+            "grid": grid_doc,
+            "window": win,
+            "outputs": {
+                layer: str(ctx.out_dir / _chunk_raster(layer, c.id)) for layer in survey.layers
+            },
+            "params": ctx.workflow.stages.ingest.model_dump(mode="json"),
+        }
+        inputs = source_paths
+        if pc is not None and pc_params is not None:
+            kwargs["point_cloud"], spills = chunk_point_cloud_args(
+                pc, pc_params, c, k, len(chunks), ctx.out_dir
+            )
+            inputs = inputs + tuple(spills)
+        specs.append(
+            TaskSpec(
+                name=f"chunk-{c.id}",
+                func=ingest_chunk,
+                kwargs=kwargs,
+                outputs=tuple(_chunk_raster(layer, c.id) for layer in survey.layers),
+                inputs=inputs,
+                params={"grid": grid_doc, "window": win, "sources": sources},
+            )
+        )
+    return specs
+
+
+def _mosaic_tasks(ctx: StageContext, chunks: Sequence[Tile]) -> list[TaskSpec]:
+    """One task per layer: its chunks mosaicked into the layer's COG (:func:`ingest_mosaic`)."""
+    survey: Survey = ctx.survey
+    grid_doc = survey.grid.to_dict()
+    specs = []
+    for layer in survey.layers:
+        parts = [
+            (str(ctx.out_dir / _chunk_raster(layer, c.id)), window_tuple(c.core)) for c in chunks
+        ]
+        specs.append(
+            TaskSpec(
+                name=f"cog-{layer}",
+                func=ingest_mosaic,
+                kwargs={
+                    "layer": layer,
+                    "chunks": parts,
+                    "grid": grid_doc,
+                    "out_path": str(ctx.out_dir / LAYERS[layer][0]),
+                    "params": ctx.workflow.stages.ingest.model_dump(mode="json"),
+                },
+                outputs=(LAYERS[layer][0],),
+                inputs=tuple(Path(p) for p, _ in parts),
+                params={"grid": grid_doc, "windows": [w for _, w in parts]},
+            )
+        )
+    return specs
+
+
 class IngestStage:
     """Survey inputs -> COGs on the working grid (roles ortho, dsm, dtm, ndsm, ...)."""
 
@@ -273,87 +371,14 @@ class IngestStage:
 
     def plan(self, ctx: StageContext) -> StagePlan:
         survey: Survey = ctx.survey
-        params = ctx.workflow.stages.ingest.model_dump(mode="json")
-        grid_doc = survey.grid.to_dict()
-        sources = {role: _source_doc(info) for role, info in survey.rasters.items()}
-        source_paths = tuple(info.path for info in survey.rasters.values())
-        layers = survey.layers
-        pc, pc_params = survey.point_cloud, survey.point_cloud_params
-        chunk_m = params["chunk_size_px"] * survey.grid.resolution_m
-        overlap_m = pc_params.required_overlap_m() if pc_params is not None else 0.0
-        chunks = make_tiles(survey.grid, tile_size_m=chunk_m, overlap_m=overlap_m)
-
-        if pc is not None:
-            windows = [window_tuple(c.padded) for c in chunks]
-            yield [
-                TaskSpec(
-                    name=f"bin-{Path(bin_folder(f.path)).name}",
-                    func=bin_point_cloud,
-                    kwargs={
-                        "survey": single_file(pc, i),
-                        "grid": grid_doc,
-                        "windows": windows,
-                        "work_dir": str(ctx.out_dir / bin_folder(f.path)),
-                    },
-                    outputs=tuple(
-                        f"{bin_folder(f.path)}/{spill_name(k, len(windows))}"
-                        for k in range(len(windows))
-                    ),
-                    inputs=(Path(f.path),),
-                    params={"grid": grid_doc, "windows": windows, "crs": pc.crs},
-                )
-                for i, f in enumerate(pc.files)
-            ]
-
-        def rel(layer: str, chunk_id: str) -> str:
-            return f"{WORK_DIR}/ingest/{layer}/{chunk_id}.tif"
-
-        specs = []
-        for k, c in enumerate(chunks):
-            win = window_tuple(c.core)
-            kwargs: dict[str, Any] = {
-                "sources": sources,
-                "grid": grid_doc,
-                "window": win,
-                "outputs": {layer: str(ctx.out_dir / rel(layer, c.id)) for layer in layers},
-                "params": params,
-            }
-            inputs = source_paths
-            if pc is not None and pc_params is not None:
-                kwargs["point_cloud"], spills = chunk_point_cloud_args(
-                    pc, pc_params, c, k, len(chunks), ctx.out_dir
-                )
-                inputs = inputs + tuple(spills)
-            specs.append(
-                TaskSpec(
-                    name=f"chunk-{c.id}",
-                    func=ingest_chunk,
-                    kwargs=kwargs,
-                    outputs=tuple(rel(layer, c.id) for layer in layers),
-                    inputs=inputs,
-                    params={"grid": grid_doc, "window": win, "sources": sources},
-                )
-            )
-        yield specs
-
-        mosaics = []
-        for layer in layers:
-            parts = [(str(ctx.out_dir / rel(layer, c.id)), window_tuple(c.core)) for c in chunks]
-            mosaics.append(
-                TaskSpec(
-                    name=f"cog-{layer}",
-                    func=ingest_mosaic,
-                    kwargs={
-                        "layer": layer,
-                        "chunks": parts,
-                        "grid": grid_doc,
-                        "out_path": str(ctx.out_dir / LAYERS[layer][0]),
-                        "params": params,
-                    },
-                    outputs=(LAYERS[layer][0],),
-                    inputs=tuple(Path(p) for p, _ in parts),
-                    params={"grid": grid_doc, "windows": [w for _, w in parts]},
-                )
-            )
-        yield mosaics
-        return StageOutput(artifacts={layer: LAYERS[layer][0] for layer in layers})
+        pc_params = survey.point_cloud_params
+        chunks = make_tiles(
+            survey.grid,
+            tile_size_m=ctx.workflow.stages.ingest.chunk_size_px * survey.grid.resolution_m,
+            overlap_m=pc_params.required_overlap_m() if pc_params is not None else 0.0,
+        )
+        if survey.point_cloud is not None:
+            yield _bin_tasks(ctx, survey.point_cloud, chunks)
+        yield _chunk_tasks(ctx, chunks)
+        yield _mosaic_tasks(ctx, chunks)
+        return StageOutput(artifacts={layer: LAYERS[layer][0] for layer in survey.layers})
