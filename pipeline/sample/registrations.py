@@ -21,13 +21,15 @@ Positions come from the scene's exact geometry (CRS metres), converted to WGS 84
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import shapely
 from pyproj import Transformer
 
-from pipeline.sample.scene import Scene
+from pipeline.sample.scene import Building, Scene
+from pipeline.sample.terrain import Terrain
 
 #: Object ids and the check expected to fail (None: expected not to fail; a warning, e.g.
 #: hidden from a viewpoint, is allowed).
@@ -69,81 +71,118 @@ def _open_ground(scene: Scene, clearance_m: float, n: int) -> list[tuple[float, 
     return chosen
 
 
-def make_registrations(scene: Scene, crs: str) -> dict[str, Any]:
-    """Registrations JSON (docs/ar.md) for ``scene`` whose coordinates are in ``crs``."""
+#: WGS 84 ``lat`` and ``lon`` (degrees) of a CRS point ``(x, y)`` (m).
+_LatLon = Callable[[float, float], dict[str, float]]
+
+
+def _wgs84(crs: str) -> _LatLon:
+    """CRS metres to WGS 84 degrees, rounded to 9 decimals (about 0.1 mm)."""
     to_ll = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
 
     def ll(x: float, y: float) -> dict[str, float]:
         lon, lat = to_ll.transform(x, y)
         return {"lat": round(float(lat), 9), "lon": round(float(lon), 9)}
 
+    return ll
+
+
+def _position(ll: _LatLon, x: float, y: float, h: float, height_ref: str) -> dict[str, Any]:
+    """A registration position: CRS point ``(x, y)`` (m) in degrees, ``h`` (m) above
+    ``height_ref`` (``ground`` or ``orthometric``)."""
+    return {**ll(x, y), "h": h, "height_ref": height_ref}
+
+
+def _placed(
+    obj_id: str, kind: str, size_m: list[float], position: dict[str, Any]
+) -> dict[str, Any]:
+    """An object registered by one position; ``size_m`` is its box (m, x y z)."""
+    return {"id": obj_id, "kind": kind, "size_m": size_m, "position": position}
+
+
+def _balloon_between_buildings(ll: _LatLon, xy: tuple[float, float]) -> dict[str, Any]:
+    """Airborne, 20 m above the ground at ``xy`` (CRS m), seen from 40 m east at eye height."""
+    x, y = xy
+    return {
+        **_placed(
+            "balloon-between-buildings",
+            "airborne",
+            [3.0, 3.0, 4.0],
+            _position(ll, x, y, 20.0, "ground"),
+        ),
+        "viewpoints": [_position(ll, x + 40.0, y, 1.6, "ground")],
+    }
+
+
+def _signboard_inside_building(ll: _LatLon, buildings: tuple[Building, ...]) -> dict[str, Any]:
+    """A ground object at the largest building's representative point (inside its walls)."""
+    largest = max(buildings, key=lambda b: b.footprint.polygon.area)
+    inside = largest.footprint.polygon.representative_point()
+    return _placed(
+        "signboard-inside-building",
+        "ground",
+        [2.0, 0.5, 3.0],
+        _position(ll, inside.x, inside.y, 0.0, "ground"),
+    )
+
+
+def _antenna_on_roof(ll: _LatLon, buildings: tuple[Building, ...]) -> dict[str, Any] | None:
+    """Roof-mounted on the largest flat roof, its base at the eave height (orthometric, m);
+    None when no roof is flat."""
+    flat = [b for b in buildings if b.roof.roof_type == "flat"]
+    if not flat:
+        return None
+    roof = max(flat, key=lambda b: b.footprint.polygon.area)
+    top = roof.footprint.polygon.representative_point()
+    roof_z = float(roof.ground_z + roof.roof.eave_height)
+    return _placed(
+        "antenna-on-roof",
+        "roof",
+        [1.0, 1.0, 3.0],
+        _position(ll, top.x, top.y, round(roof_z, 3), "orthometric"),
+    )
+
+
+def _stage_three_point(ll: _LatLon, terrain: Terrain, xy: tuple[float, float]) -> dict[str, Any]:
+    """A 6 m x 4 m ground object registered by three of its corners on the terrain at ``xy``."""
+    sx, sy = xy
+    ground = float(terrain.elevation(np.array(sx), np.array(sy)))
+    corners = [(-3.0, -2.0), (3.0, -2.0), (-3.0, 2.0)]  # object frame, yaw 0: x east, y north
+    return {
+        "id": "stage-three-point",
+        "kind": "ground",
+        "size_m": [6.0, 4.0, 1.0],
+        "three_point": {
+            "object_points": [[u, v, 0.0] for u, v in corners],
+            "world_points": [
+                _position(ll, sx + u, sy + v, round(ground, 3), "orthometric") for u, v in corners
+            ],
+        },
+    }
+
+
+def make_registrations(scene: Scene, crs: str) -> dict[str, Any]:
+    """Registrations JSON (docs/ar.md) for ``scene`` whose coordinates are in ``crs``.
+
+    Positions are WGS 84 degrees; ``h`` is metres above the ground or orthometric. A survey
+    too small for four open-ground spots, or without buildings, gets no objects.
+    """
+    ll = _wgs84(crs)
     spots = _open_ground(scene, 8.0, 4)
     if len(spots) < 4 or not scene.buildings:
         return {"objects": []}  # a tiny survey has no room for the demonstration
     kiosk, balloon, bench, stage = spots
-    largest = max(scene.buildings, key=lambda b: b.footprint.polygon.area)
-    inside = largest.footprint.polygon.representative_point()
-    flat = [b for b in scene.buildings if b.roof.roof_type == "flat"]
     objects: list[dict[str, Any]] = [
-        {
-            "id": "kiosk-open-ground",
-            "kind": "ground",
-            "size_m": [2.0, 2.0, 2.5],
-            "position": {**ll(*kiosk), "h": 0.0, "height_ref": "ground"},
-        },
-        {
-            "id": "balloon-between-buildings",
-            "kind": "airborne",
-            "size_m": [3.0, 3.0, 4.0],
-            "position": {**ll(*balloon), "h": 20.0, "height_ref": "ground"},
-            "viewpoints": [{**ll(balloon[0] + 40.0, balloon[1]), "h": 1.6, "height_ref": "ground"}],
-        },
-        {
-            "id": "signboard-inside-building",
-            "kind": "ground",
-            "size_m": [2.0, 0.5, 3.0],
-            "position": {**ll(inside.x, inside.y), "h": 0.0, "height_ref": "ground"},
-        },
-        {
-            "id": "bench-floating",
-            "kind": "ground",
-            "size_m": [2.0, 0.6, 0.8],
-            "position": {**ll(*bench), "h": 1.5, "height_ref": "ground"},
-        },
+        _placed(
+            "kiosk-open-ground", "ground", [2.0, 2.0, 2.5], _position(ll, *kiosk, 0.0, "ground")
+        ),
+        _balloon_between_buildings(ll, balloon),
+        _signboard_inside_building(ll, scene.buildings),
+        _placed("bench-floating", "ground", [2.0, 0.6, 0.8], _position(ll, *bench, 1.5, "ground")),
     ]
-    if flat:
-        roof = max(flat, key=lambda b: b.footprint.polygon.area)
-        top = roof.footprint.polygon.representative_point()
-        roof_z = float(roof.ground_z + roof.roof.eave_height)
-        objects.append(
-            {
-                "id": "antenna-on-roof",
-                "kind": "roof",
-                "size_m": [1.0, 1.0, 3.0],
-                "position": {
-                    **ll(top.x, top.y),
-                    "h": round(roof_z, 3),
-                    "height_ref": "orthometric",
-                },
-            }
-        )
-    sx, sy = stage
-    ground = float(scene.terrain.elevation(np.array(sx), np.array(sy)))
-    corners = [(-3.0, -2.0), (3.0, -2.0), (-3.0, 2.0)]  # object frame, yaw 0: x east, y north
-    objects.append(
-        {
-            "id": "stage-three-point",
-            "kind": "ground",
-            "size_m": [6.0, 4.0, 1.0],
-            "three_point": {
-                "object_points": [[u, v, 0.0] for u, v in corners],
-                "world_points": [
-                    {**ll(sx + u, sy + v), "h": round(ground, 3), "height_ref": "orthometric"}
-                    for u, v in corners
-                ],
-            },
-        }
-    )
+    antenna = _antenna_on_roof(ll, scene.buildings)
+    if antenna is not None:
+        objects.append(antenna)
+    objects.append(_stage_three_point(ll, scene.terrain, stage))
     return {"objects": objects}
 
 
