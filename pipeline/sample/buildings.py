@@ -9,7 +9,7 @@ exact footprints, exact raster masks (pixel centre inside a rectangle) and per-w
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
@@ -131,6 +131,109 @@ def draw_shape(rng: np.random.Generator) -> tuple[str, tuple[Rect, ...]]:
     return shape, _centre_and_scale(rects, scale)
 
 
+@dataclass
+class _Placed:
+    """The footprints placed so far, with what the clearance test needs of each (CRS metres).
+
+    ``buffered[i]`` is footprint ``i`` grown by ``GAP_M`` (mitred corners); ``boxes[i]`` its
+    bounds ``(minx, miny, maxx, maxy)``, a cheap first filter before the exact tests.
+    """
+
+    site: Polygon
+    blocked: Polygon
+    footprints: list[Footprint] = field(default_factory=list)
+    buffered: list[Polygon] = field(default_factory=list)
+    boxes: np.ndarray = field(default_factory=lambda: np.empty((0, 4)))
+
+    def _near(self, poly: Polygon) -> np.ndarray:
+        """Indices of the placed footprints whose bounds come within ``GAP_M`` of ``poly``'s."""
+        b = poly.bounds
+        boxes = self.boxes
+        return np.flatnonzero(
+            (boxes[:, 0] < b[2] + GAP_M)
+            & (boxes[:, 2] > b[0] - GAP_M)
+            & (boxes[:, 1] < b[3] + GAP_M)
+            & (boxes[:, 3] > b[1] - GAP_M)
+        )
+
+    def fits(self, poly: Polygon, partner: int | None) -> bool:
+        """Whether ``poly`` lies in the site, off the blocked areas and ``GAP_M`` clear of every
+        placed footprint but ``partner``, which it may touch along a wall (overlap <= 1e-3 m2)."""
+        if not self.site.contains(poly) or self.blocked.intersects(poly):
+            return False
+        if self.boxes.shape[0] == 0:
+            return True
+        for i in self._near(poly):
+            if i == partner:
+                if self.footprints[i].polygon.intersection(poly).area > 1e-3:
+                    return False
+            elif self.buffered[i].intersects(poly):
+                return False
+        return True
+
+    def add(self, fp: Footprint) -> None:
+        self.footprints.append(fp)
+        self.buffered.append(fp.polygon.buffer(GAP_M, join_style="mitre"))
+        self.boxes = np.vstack([self.boxes, np.array(fp.polygon.bounds)])
+
+
+def _terraced_neighbour(rng: np.random.Generator, prev: Footprint) -> Footprint:
+    """A rectangle wall-to-wall with the rectangle ``prev`` at one end of its main axis,
+    0.8 to 1.1 times as deep, one long side in line with one of ``prev``'s, and at least
+    ``MIN_AREA_M2``; same rotation as ``prev``."""
+    bar = prev.rects[0]
+    depth = bar.width * rng.uniform(0.8, 1.1)
+    length = float(np.clip(depth * rng.uniform(1.0, 2.2), 6.0, 40.0))
+    if length * depth < MIN_AREA_M2:
+        length = MIN_AREA_M2 / depth
+    rects = (Rect(-length / 2, length / 2, -depth / 2, depth / 2),)
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    # centre offset in prev's frame: the two ends touch, one long side of each in line
+    du = side * (bar.length + length) / 2
+    dv = (bar.width - depth) / 2 * rng.choice([-1.0, 1.0])
+    cx, cy = prev.to_world(np.array(du), np.array(dv))
+    return Footprint(
+        "rectangle",
+        rects,
+        float(cx),
+        float(cy),
+        prev.theta,
+        footprint_polygon(rects, float(cx), float(cy), prev.theta),
+    )
+
+
+def _draw_theta(
+    rng: np.random.Generator,
+    cx: float,
+    cy: float,
+    orientations: np.ndarray,
+    orientation_at: Callable[[float, float], float],
+) -> float:
+    """Rotation (rad, in [0, pi)) of a building centred at ``(cx, cy)`` (CRS m): 80 % follow
+    the nearest street (along it or square to it, jittered by a normal of 0.04 rad), the rest one of
+    the street-grid ``orientations`` give or take 0.6 rad."""
+    if rng.random() < 0.8:
+        theta = orientation_at(cx, cy) + rng.choice([0.0, np.pi / 2]) + rng.normal(0, 0.04)
+    else:
+        theta = float(rng.choice(orientations)) + rng.uniform(-0.6, 0.6)
+    return float(np.mod(theta, np.pi))
+
+
+def _free_standing(
+    rng: np.random.Generator,
+    bounds: tuple[float, float, float, float],
+    orientations: np.ndarray,
+    orientation_at: Callable[[float, float], float],
+) -> Footprint:
+    """A footprint of a random shape, centred uniformly in ``bounds`` (CRS m)."""
+    minx, miny, maxx, maxy = bounds
+    shape, rects = draw_shape(rng)
+    cx = float(rng.uniform(minx, maxx))
+    cy = float(rng.uniform(miny, maxy))
+    theta = _draw_theta(rng, cx, cy, orientations, orientation_at)
+    return Footprint(shape, rects, cx, cy, theta, footprint_polygon(rects, cx, cy, theta))
+
+
 def place_footprints(
     rng: np.random.Generator,
     n_target: int,
@@ -144,6 +247,8 @@ def place_footprints(
 
     Parameters
     ----------
+    rng:
+        The buildings' random stream (the draws, in order, fix the layout).
     site:
         Where footprints may lie (CRS metres).
     blocked:
@@ -159,71 +264,20 @@ def place_footprints(
     list of Footprint
         About 15 % are placed wall-to-wall against the previous one (terraced pairs).
     """
-    placed: list[Footprint] = []
-    buffered: list[Polygon] = []
-    minx, miny, maxx, maxy = site.bounds
+    placed = _Placed(site, blocked)
+    bounds = site.bounds
     shapely.prepare(site)
     shapely.prepare(blocked)
-    boxes = np.empty((0, 4))
     attempts = 0
-
-    def fits(poly: Polygon, partner: int | None) -> bool:
-        if not site.contains(poly) or blocked.intersects(poly):
-            return False
-        if boxes.shape[0] == 0:
-            return True
-        b = poly.bounds
-        near = np.flatnonzero(
-            (boxes[:, 0] < b[2] + GAP_M)
-            & (boxes[:, 2] > b[0] - GAP_M)
-            & (boxes[:, 1] < b[3] + GAP_M)
-            & (boxes[:, 3] > b[1] - GAP_M)
-        )
-        for i in near:
-            if i == partner:
-                if placed[i].polygon.intersection(poly).area > 1e-3:
-                    return False
-            elif buffered[i].intersects(poly):
-                return False
-        return True
-
-    while len(placed) < n_target and attempts < max_attempts:
+    while len(placed.footprints) < n_target and attempts < max_attempts:
         attempts += 1
-        terraced = bool(placed) and placed[-1].shape == "rectangle" and rng.random() < 0.3
-        if terraced:
-            prev = placed[-1]
-            r0 = prev.rects[0]
-            depth = r0.width * rng.uniform(0.8, 1.1)
-            length = float(np.clip(depth * rng.uniform(1.0, 2.2), 6.0, 40.0))
-            if length * depth < MIN_AREA_M2:
-                length = MIN_AREA_M2 / depth
-            rects = (Rect(-length / 2, length / 2, -depth / 2, depth / 2),)
-            side = 1.0 if rng.random() < 0.5 else -1.0
-            du = side * (r0.length + length) / 2
-            dv = (r0.width - depth) / 2 * rng.choice([-1.0, 1.0])
-            cx, cy = prev.to_world(np.array(du), np.array(dv))
-            fp = Footprint(
-                "rectangle",
-                rects,
-                float(cx),
-                float(cy),
-                prev.theta,
-                footprint_polygon(rects, float(cx), float(cy), prev.theta),
-            )
-            partner: int | None = len(placed) - 1
+        prev = placed.footprints[-1] if placed.footprints else None
+        # a terraced neighbour only after a rectangle, and only 30 % of the time
+        partner: int | None
+        if prev is not None and prev.shape == "rectangle" and rng.random() < 0.3:
+            fp, partner = _terraced_neighbour(rng, prev), len(placed.footprints) - 1
         else:
-            shape, rects = draw_shape(rng)
-            cx = float(rng.uniform(minx, maxx))
-            cy = float(rng.uniform(miny, maxy))
-            if rng.random() < 0.8:
-                theta = orientation_at(cx, cy) + rng.choice([0.0, np.pi / 2]) + rng.normal(0, 0.04)
-            else:
-                theta = float(rng.choice(orientations)) + rng.uniform(-0.6, 0.6)
-            theta = float(np.mod(theta, np.pi))
-            fp = Footprint(shape, rects, cx, cy, theta, footprint_polygon(rects, cx, cy, theta))
-            partner = None
-        if fits(fp.polygon, partner):
-            placed.append(fp)
-            buffered.append(fp.polygon.buffer(GAP_M, join_style="mitre"))
-            boxes = np.vstack([boxes, np.array(fp.polygon.bounds)])
-    return placed
+            fp, partner = _free_standing(rng, bounds, orientations, orientation_at), None
+        if placed.fits(fp.polygon, partner):
+            placed.add(fp)
+    return placed.footprints
