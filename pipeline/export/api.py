@@ -33,7 +33,7 @@ from pipeline.export.index import (
     TileSchemeInfo,
     TwinIndex,
 )
-from pipeline.export.mesh import Block, build_mesh
+from pipeline.export.mesh import Block, TileMesh, build_mesh
 from pipeline.export.params import ExportParams
 from pipeline.export.scheme import TileScheme
 from pipeline.export.tileset import TileContent, build_tileset
@@ -325,8 +325,22 @@ def _write_tile(
     """Mesh the tile's buildings with a height into ``tiles/{tid}.glb`` (ENU frame at the
     tile's footprints, property table of its buildings); its index entry."""
     members = np.flatnonzero(b.tile_of == tid)
+    out = _TileOut(_tile_entry(tid, len(members), scheme), members)
+    mesh_members = members[b.has_height[members]]
+    if not len(mesh_members):
+        return out
+    frame_t = _tile_frame(b.footprint[mesh_members], b.ground[mesh_members], crs, heights)
+    mesh, present = _mesh_buildings(b, mesh_members, crs, heights, params, frame_t)
+    out.mesh_failed = len(mesh_members) - len(present)
+    if not mesh.empty:
+        _write_glb(out, b, mesh, mesh_members[present], frame_t, twin, crs, heights)
+    return out
+
+
+def _tile_entry(tid: str, building_count: int, scheme: TileScheme) -> TileEntry:
+    """The index entry of tile ``tid`` (``column_row``) before anything is written for it."""
     col, row = map(int, tid.split("_"))
-    entry = TileEntry(
+    return TileEntry(
         id=tid,
         column=col,
         row=row,
@@ -335,38 +349,58 @@ def _write_tile(
         origin=None,
         glb=None,
         geojson=None,
-        building_count=len(members),
+        building_count=building_count,
         mesh_count=0,
     )
-    out = _TileOut(entry, members)
-    mesh_members = members[b.has_height[members]]
-    if not len(mesh_members):
-        return out
+
+
+def _mesh_buildings(
+    b: _Buildings,
+    rows: np.ndarray,
+    crs: str,
+    heights: HeightModel,
+    params: ExportParams,
+    frame_t: TileFrame,
+) -> tuple[TileMesh, np.ndarray]:
+    """One mesh of buildings ``rows`` (prisms or roof parts, LoD set per building) in the tile
+    frame ``frame_t``; flags the buildings with a part that failed to triangulate and marks
+    the meshed ones. Returns the mesh and the sorted positions in ``rows`` that it holds; the
+    mesh's feature ids index those (the rows of the GLB's property table)."""
     blocks: list[Block] = []
-    for k, i in enumerate(mesh_members):
+    for k, i in enumerate(rows):
         parts = attrs.parts(b.roof_parts[i])
         block, b.lod[i] = _blocks_of(
             int(i), b.parts[i], b.ground[i], b.roof[i], parts, params, b.flags, k
         )
         blocks.extend(block)
-    frame_t = _tile_frame(b.footprint[mesh_members], b.ground[mesh_members], crs, heights)
     mesh, failed = build_mesh(blocks, crs, heights, frame_t)
     for k in {blocks[j].feature for j in failed}:
         _flag(
             b.flags,
-            int(mesh_members[k]),
+            int(rows[k]),
             "mesh_failed",
             "a footprint part could not be triangulated; part left out",
         )
     present = np.unique(mesh.feature_ids)
-    b.meshed[mesh_members[present]] = True
-    b.lod[mesh_members[np.setdiff1d(np.arange(len(mesh_members)), present)]] = None
-    out.mesh_failed = len(mesh_members) - len(present)
-    if mesh.empty:
-        return out
+    b.meshed[rows[present]] = True
+    b.lod[rows[np.setdiff1d(np.arange(len(rows)), present)]] = None
     # Feature ids = rows of the property table: renumber densely over meshed ones.
     mesh.feature_ids = np.searchsorted(present, mesh.feature_ids)
-    rows = mesh_members[present]
+    return mesh, present
+
+
+def _write_glb(
+    out: _TileOut,
+    b: _Buildings,
+    mesh: TileMesh,
+    rows: np.ndarray,
+    frame_t: TileFrame,
+    twin: Path,
+    crs: str,
+    heights: HeightModel,
+) -> None:
+    """Write the tile's GLB (``mesh`` of buildings ``rows``, with their property table) and
+    fill in its tileset content and index entry (origin, file reference, mesh count)."""
     table = attrs.table(
         rows,
         b.frame,
@@ -379,6 +413,7 @@ def _write_tile(
         b.record_id,
         b.flags,
     )
+    tid = out.entry.id
     extras = {"working_crs": _crs_label(crs), "heights_in_ecef": heights.in_ecef}
     data = glb_bytes(mesh, table, frame_t, tile_id=tid, extras=extras)
     out.glb = twin / "tiles" / f"{tid}.glb"
@@ -389,12 +424,11 @@ def _write_tile(
         tid, f"tiles/{tid}.glb", frame_t, pos32.min(0).astype(float), pos32.max(0).astype(float),
         len(rows),
     )  # fmt: skip
-    entry.origin = LocalOrigin(
+    out.entry.origin = LocalOrigin(
         longitude=frame_t.lon, latitude=frame_t.lat, height=frame_t.h, transform=frame_t.transform()
     )
-    entry.glb = attrs.fileref(twin, out.glb, data)
-    entry.mesh_count = len(rows)
-    return out
+    out.entry.glb = attrs.fileref(twin, out.glb, data)
+    out.entry.mesh_count = len(rows)
 
 
 def _write_geojson(
