@@ -343,7 +343,66 @@ def align_silhouette(
         raise ValueError(f"mask shape {obs.shape} != camera {(intr.height, intr.width)}")
     if not obs.any():
         return _refusal(method, "empty mask", "the building mask has no building pixel", notes)
-    rend = render(scene, intr, tpl.R_sensor, tpl.C_gps, step)
+    start = _coarse_start(scene, tpl, obs, method, step, notes)
+    if isinstance(start, SilhouetteMatch):
+        return start
+    sd_obs, grad_obs = _observed_edge_field(obs)
+    priors = priors_of(tpl.with_correspondences(np.zeros((0, 2)), np.zeros((0, 3))))
+    ctx = _Ctx(scene, tpl, sd_obs, grad_obs, priors, method, step, max_points, tol_m, tol_deg)
+    gates = (gate_px, gate_px / 3.0)
+    R, C, it, fail = _icp(ctx, start.R, start.C, gates, max_iter)
+    if fail is not None:
+        return _refusal(
+            method, fail[0], fail[1], notes, iou_initial=start.iou_initial, iterations=it
+        )
+    spread = _restart_spread(ctx, R, C, gates, max_iter)
+    if spread > STABILITY_TOL_M:
+        return _refusal(
+            method,
+            "degenerate geometry",
+            f"the silhouette does not pin the position: restarted {STABILITY_STEP_M:g} m away "
+            f"the alignment settles {spread:.2f} m from its first solution "
+            f"(> {STABILITY_TOL_M:g} m); too few distinct building edges in view",
+            notes,
+            iou_initial=start.iou_initial,
+            iterations=it,
+        )
+    notes.append(f"restarts {STABILITY_STEP_M:g} m away settle within {spread:.3f} m")
+    limits = _FitLimits(min_gate_px, min_iou, min_edge_fraction, use_corners)
+    return _final(ctx, obs, start, R, C, limits, notes, it)
+
+
+@dataclass
+class _Start:
+    """Where the iterations begin: the coarse pose, and the overlap seen at the sensor pose."""
+
+    R: NDArray  # ENU -> camera rotation of the best coarse candidate
+    C: NDArray  # its camera centre, ENU m
+    obs_s: NDArray[np.bool_]  # observed mask on the render grid (every step-th pixel)
+    iou_initial: float  # rendered vs observed silhouette at the GPS/compass pose
+
+
+@dataclass(frozen=True)
+class _FitLimits:
+    """The final solve's gate and acceptance limits (the parameters of :func:`align_silhouette`)."""
+
+    min_gate_px: float
+    min_iou: float
+    min_edge_fraction: float
+    use_corners: bool
+
+
+def _coarse_start(
+    scene: RayScene,
+    tpl: PoseProblem,
+    obs: NDArray[np.bool_],
+    method: str,
+    step: int,
+    notes: list[str],
+) -> _Start | SilhouetteMatch:
+    """The IoU at the sensor pose and the coarse start, or the refusal when no twin building
+    is in view or none of the coarse poses overlaps the mask (IoU < ``MIN_COARSE_IOU``)."""
+    rend = render(scene, tpl.intrinsics, tpl.R_sensor, tpl.C_gps, step)
     if not rend.mask.any():
         return _refusal(
             method,
@@ -368,34 +427,17 @@ def align_silhouette(
         f"coarse search over {n_cand} positions: start {np.round(C - tpl.C_gps, 1).tolist()} m "
         f"from the GPS fix, IoU {iou0:.3f} -> {iou_c:.3f} (at 1/16 resolution)"
     )
+    return _Start(R, C, obs_s, iou0)
+
+
+def _observed_edge_field(obs: NDArray[np.bool_]) -> tuple[NDArray, tuple[NDArray, NDArray]]:
+    """Signed distance to the observed mask edge (px) and its gradient (d/du, d/dv)."""
     sd_obs = signed_distance(obs)
-    grad_obs = (  # d sd / du, d sd / dv (a 3x3 Sobel is 8 times the derivative)
+    grad_obs = (  # a 3x3 Sobel is 8 times the derivative
         cv2.Sobel(sd_obs, cv2.CV_32F, 1, 0, ksize=3) / 8.0,
         cv2.Sobel(sd_obs, cv2.CV_32F, 0, 1, ksize=3) / 8.0,
     )
-    pre = tpl.with_correspondences(np.zeros((0, 2)), np.zeros((0, 3)))
-    priors = priors_of(pre)
-    ctx = _Ctx(scene, tpl, sd_obs, grad_obs, priors, method, step, max_points, tol_m, tol_deg)
-    R, C, it, fail = _icp(ctx, R, C, (gate_px, gate_px / 3.0), max_iter)
-    if fail is not None:
-        return _refusal(method, fail[0], fail[1], notes, iou_initial=iou0, iterations=it)
-    spread = _restart_spread(ctx, R, C, (gate_px, gate_px / 3.0), max_iter)
-    if spread > STABILITY_TOL_M:
-        return _refusal(
-            method,
-            "degenerate geometry",
-            f"the silhouette does not pin the position: restarted {STABILITY_STEP_M:g} m away "
-            f"the alignment settles {spread:.2f} m from its first solution "
-            f"(> {STABILITY_TOL_M:g} m); too few distinct building edges in view",
-            notes,
-            iou_initial=iou0,
-            iterations=it,
-        )
-    notes.append(f"restarts {STABILITY_STEP_M:g} m away settle within {spread:.3f} m")
-    return _final(
-        scene, tpl, obs, obs_s, R, C, sd_obs, grad_obs, priors, method, step, max_points,
-        min_gate_px, min_iou, min_edge_fraction, use_corners, notes, iou0, it,
-    )  # fmt: skip
+    return sd_obs, grad_obs
 
 
 @dataclass
@@ -496,99 +538,180 @@ def _angle_deg(Ra: NDArray, Rb: NDArray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos_a, -1.0, 1.0))))
 
 
+@dataclass
+class _FinalMatches:
+    """Correspondences at the converged pose, in the estimator's order: edges, then corners."""
+
+    pixels: NDArray  # (N, 2) observed px: edge targets on the normals, then mask corners
+    world: NDArray  # (N, 3) twin points, ENU m
+    kind: NDArray[np.str_]  # (N,) "edge" or "corner"
+    edge_normals: NDArray  # (n_edge, 2) outward unit normals of the predicted edge points
+    edge_residuals_px: NDArray  # (n_edge,) observed - predicted edge along the normal, px
+    corner_pixels: NDArray  # (n_corner, 2) px
+    corner_world: NDArray  # (n_corner, 3) ENU m
+    sigma_px: float  # pixel sigma handed to the estimator
+
+    @property
+    def n_edge(self) -> int:
+        return len(self.edge_normals)
+
+
 def _final(
-    scene, tpl, obs, obs_s, R, C, sd_obs, grad_obs, priors, method, step, max_points,
-    min_gate, min_iou, min_frac, use_corners, notes, iou0, it,
-) -> SilhouetteMatch:  # fmt: skip
+    ctx: _Ctx,
+    obs: NDArray[np.bool_],
+    start: _Start,
+    R: NDArray,
+    C: NDArray,
+    limits: _FitLimits,
+    notes: list[str],
+    it: int,
+) -> SilhouetteMatch:
     """Final matches at the converged pose, the estimator, the honest covariance and checks."""
-    intr = tpl.intrinsics
-    rend = render(scene, intr, R, C, step)
-    edges = _predicted_edges(scene, tpl, R, C, rend, max_points)
-    targets, k = _match_edges(edges, sd_obs, grad_obs, signed_distance(rend.mask), step, min_gate)
-    lam = np.einsum("ij,ij->i", targets - edges.uv[k], edges.normal[k])
-    mad = 1.4826 * np.median(np.abs(lam - np.median(lam)))
-    core = np.abs(lam - np.median(lam)) <= 3.5 * max(mad, 0.1)
-    sigma = max(tpl.pixel_sigma_px, float(np.sqrt(np.mean(lam[core] ** 2))))
-    nrm, ne = edges.normal[k], len(k)
-    cpx, cw = np.zeros((0, 2)), np.zeros((0, 3))
-    if use_corners:
-        cpx, cw = _corners(scene, tpl, R, C, scene.vertices, rend, obs)
-    pix, wor = np.vstack((targets, cpx)), np.vstack((edges.world[k], cw))
-    kind = np.array(["edge"] * ne + ["corner"] * len(cpx), "<U6")
-    est = estimate(tpl.with_correspondences(pix, wor, sigma), method)
+    tpl = ctx.tpl
+    m = _final_matches(ctx, obs, R, C, limits)
+    est = estimate(tpl.with_correspondences(m.pixels, m.world, m.sigma_px), ctx.method)
     est.notes = (
         notes
         + [
-            f"silhouette: {ne} edge points (point-to-edge), {len(cpx)} corners, edge sigma "
-            f"{sigma:.2f} px, {it} iterations"
+            f"silhouette: {m.n_edge} edge points (point-to-edge), {len(m.corner_pixels)} "
+            f"corners, edge sigma {m.sigma_px:.2f} px, {it} iterations"
         ]
         + est.notes
     )
     result = SilhouetteMatch(
-        estimate=est, pixels=pix, world=wor, kind=kind, iterations=it, converged=True,
-        iou_initial=iou0, edge_sigma_px=sigma, notes=notes,
+        estimate=est, pixels=m.pixels, world=m.world, kind=m.kind, iterations=it, converged=True,
+        iou_initial=start.iou_initial, edge_sigma_px=m.sigma_px, notes=notes,
     )  # fmt: skip
     if not est.ok:
         return result
+    cov = _point_to_edge_covariance(ctx, est, m)
+    kw = dict(reprojection_rms_px=est.reprojection_rms_px, inliers=est.inliers, notes=est.notes)
+    gated = _precision_refusal(est, cov, tpl, kw)
+    if gated is None:
+        gated = _gps_refusal(est, tpl, kw)
+    if gated is not None:
+        result.estimate = gated
+        return result
+    result.iou, result.edge_fraction = _final_overlap(ctx, est, start.obs_s, limits.min_gate_px)
+    if result.iou < limits.min_iou or result.edge_fraction < limits.min_edge_fraction:
+        result.estimate = refused(
+            est.method,
+            "poor fit",
+            f"after alignment the silhouettes overlap {result.iou:.2f} (IoU; need "
+            f"{limits.min_iou}) and {result.edge_fraction:.0%} of the twin's edge points find "
+            f"the mask edge within {limits.min_gate_px:g} px (need "
+            f"{limits.min_edge_fraction:.0%}): a wrong fit, or the twin does not match the scene",
+            **kw,
+        )
+    return result
+
+
+def _final_matches(
+    ctx: _Ctx, obs: NDArray[np.bool_], R: NDArray, C: NDArray, limits: _FitLimits
+) -> _FinalMatches:
+    """Edge points matched within the final gate plus (``use_corners``) silhouette corners."""
+    rend = render(ctx.scene, ctx.tpl.intrinsics, R, C, ctx.step)
+    edges = _predicted_edges(ctx.scene, ctx.tpl, R, C, rend, ctx.max_points)
+    targets, k = _match_edges(
+        edges, ctx.sd_obs, ctx.grad_obs, signed_distance(rend.mask), ctx.step, limits.min_gate_px
+    )
+    lam = np.einsum("ij,ij->i", targets - edges.uv[k], edges.normal[k])
+    cpx, cw = np.zeros((0, 2)), np.zeros((0, 3))
+    if limits.use_corners:
+        cpx, cw = _corners(ctx.scene, ctx.tpl, R, C, ctx.scene.vertices, rend, obs)
+    return _FinalMatches(
+        pixels=np.vstack((targets, cpx)),
+        world=np.vstack((edges.world[k], cw)),
+        kind=np.array(["edge"] * len(k) + ["corner"] * len(cpx), "<U6"),
+        edge_normals=edges.normal[k],
+        edge_residuals_px=lam,
+        corner_pixels=cpx,
+        corner_world=cw,
+        sigma_px=_edge_sigma_px(lam, ctx.tpl.pixel_sigma_px),
+    )
+
+
+def _edge_sigma_px(lam: NDArray, floor_px: float) -> float:
+    """RMS of the normal residuals (px) within 3.5 robust sigmas of their median, at least
+    ``floor_px``: the mask's own spread, not inflated by the few edges that still miss."""
+    mad = 1.4826 * np.median(np.abs(lam - np.median(lam)))
+    core = np.abs(lam - np.median(lam)) <= 3.5 * max(mad, 0.1)
+    return max(floor_px, float(np.sqrt(np.mean(lam[core] ** 2))))
+
+
+def _point_to_edge_covariance(ctx: _Ctx, est: PoseEstimate, m: _FinalMatches) -> NDArray:
+    """Set ``est``'s position covariance (ENU m^2) and heading sigma from point-to-edge rows;
+    returns the full 6 x 6 covariance (position, rotation)."""
     # The estimator saw each edge point as a 2D point, so its covariance counts the tangential
     # component (zero by construction) as information. Recompute it from the point-to-edge
     # rows of its inliers, 6-DoF with the compass/IMU priors (so a rotation held fixed by the
     # method still contributes its stated uncertainty).
+    intr = ctx.tpl.intrinsics
     inl = est.inliers
+    ne = m.n_edge
     ie, ic = inl[inl < ne], inl[inl >= ne] - ne
-    rpx, rn, rP = _rows(pix[ie], nrm[ie], wor[ie], cpx[ic], cw[ic])
+    rpx, rn, rP = _rows(
+        m.pixels[ie], m.edge_normals[ie], m.world[ie], m.corner_pixels[ic], m.corner_world[ic]
+    )
     fit = edge_step(
         rP, intr.undistort_pixels(rpx), rn, est.R, est.position_enu,
-        fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy, dof="6dof", sigma_px=sigma,
-        priors=priors, iterations=0,
+        fx=intr.fx, fy=intr.fy, cx=intr.cx, cy=intr.cy, dof="6dof", sigma_px=m.sigma_px,
+        priors=ctx.priors, iterations=0,
     )  # fmt: skip
     # Mask errors are smooth along an edge, so neighbouring samples are not independent:
     # inflate by 1 + rho k (rho: correlation of neighbours' residuals, k: neighbours per
     # sample within CORR_PX), the usual effective-sample-size factor.
-    infl = _correlation_inflation(pix[ie], lam[ie] if len(ie) else lam[:0])
+    lam = m.edge_residuals_px
+    infl = _correlation_inflation(m.pixels[ie], lam[ie] if len(ie) else lam[:0])
     cov = fit.covariance * infl
     if infl > 1.05:
         est.notes.append(f"covariance x{infl:.2f} for correlated edge errors")
     est.covariance_enu = cov[:3, :3]
     est.heading_sigma_deg = float(np.degrees(np.sqrt(max(cov[5, 5], 0.0))))
-    kw = dict(reprojection_rms_px=est.reprojection_rms_px, inliers=est.inliers, notes=est.notes)
+    return cov
+
+
+def _precision_refusal(
+    est: PoseEstimate, cov: NDArray, tpl: PoseProblem, kw: dict[str, Any]
+) -> PoseEstimate | None:
+    """Refusal when the silhouette fixes the position no better than half the GPS sigma."""
     hsd = est.horizontal_sigma_m
     if not np.all(np.isfinite(cov)) or hsd is None or hsd > GAIN_FACTOR * tpl.horizontal_sigma_m:
-        result.estimate = refused(
+        return refused(
             est.method,
             "degenerate geometry",
             f"the silhouette fixes the position only to {hsd:.2f} m (point-to-edge "
             f"covariance), not better than half the GPS sigma {tpl.horizontal_sigma_m:g} m",
             **kw,
         )
-        return result
+    return None
+
+
+def _gps_refusal(est: PoseEstimate, tpl: PoseProblem, kw: dict[str, Any]) -> PoseEstimate | None:
+    """Refusal when the correction is beyond the chi-square gate of the GPS fix (ENU m)."""
     S = est.covariance_enu + np.diag(
         [tpl.horizontal_sigma_m**2, tpl.horizontal_sigma_m**2, tpl.vertical_sigma_m**2]
     )
     d = est.correction_enu
     m2 = float(d @ np.linalg.solve(S, d))
     if m2 > GPS_GATE_CHI2:
-        result.estimate = refused(
+        return refused(
             est.method,
             "inconsistent with GPS prior",
             f"correction {np.round(d, 2).tolist()} m is {np.sqrt(m2):.1f} sigma from the GPS fix",
             **kw,
         )
-        return result
-    final = render(scene, intr, est.R, est.position_enu, step)
-    result.iou = iou(final.mask, obs_s)
-    e2 = _predicted_edges(scene, tpl, est.R, est.position_enu, final, max_points)
-    _, k2 = _match_edges(e2, sd_obs, grad_obs, signed_distance(final.mask), step, min_gate)
-    frac = len(k2) / max(len(e2.uv), 1)
-    result.edge_fraction = frac
-    if result.iou < min_iou or frac < min_frac:
-        result.estimate = refused(
-            est.method,
-            "poor fit",
-            f"after alignment the silhouettes overlap {result.iou:.2f} (IoU; need {min_iou}) "
-            f"and {frac:.0%} of the twin's edge points find the mask edge within "
-            f"{min_gate:g} px (need {min_frac:.0%}): a wrong fit, or the twin does not match "
-            "the scene",
-            **kw,
-        )
-    return result
+    return None
+
+
+def _final_overlap(
+    ctx: _Ctx, est: PoseEstimate, obs_s: NDArray[np.bool_], min_gate_px: float
+) -> tuple[float, float]:
+    """Mask IoU (render grid) and share of twin edge points finding the mask edge at ``est``."""
+    final = render(ctx.scene, ctx.tpl.intrinsics, est.R, est.position_enu, ctx.step)
+    mask_iou = iou(final.mask, obs_s)
+    e2 = _predicted_edges(ctx.scene, ctx.tpl, est.R, est.position_enu, final, ctx.max_points)
+    _, k2 = _match_edges(
+        e2, ctx.sd_obs, ctx.grad_obs, signed_distance(final.mask), ctx.step, min_gate_px
+    )
+    return mask_iou, len(k2) / max(len(e2.uv), 1)
