@@ -271,69 +271,158 @@ def _fit(problem, method, P, xy, huber: bool, seeds=None) -> Refined:
     )
 
 
-def _solve(problem, method, valid, robust, rng, notes) -> PoseEstimate:
-    intr = problem.intrinsics
-    xy_all = intr.normalize(problem.pixels)
-    name = method
-    sig = problem.pixel_sigma_px
+# Unknowns of each model: 2 equations a correspondence minus these are the spare equations.
+_UNKNOWNS = {"known-rotation": 3, "4dof": 4, "pnp": 6}
+
+
+def _solve(
+    problem: PoseProblem,
+    method: str,
+    valid: NDArray,
+    robust: bool,
+    rng: np.random.Generator | None,
+    notes: list[str],
+) -> PoseEstimate:
+    """Fit ``method`` to the ``valid`` correspondences and gate the result.
+
+    With ``robust`` and at least 5 correspondences: RANSAC consensus, Huber refinement with
+    re-selection of inliers, then a plain least-squares fit on them (method ``"<method>+ransac"``).
+    """
+    xy_all = problem.intrinsics.normalize(problem.pixels)
     if robust and len(valid) >= 5:
         name = f"{method}+ransac"
-        thr = max(6.0 * sig, 3.0 * sig + 0.5 * intr.fx * np.radians(problem.tilt_sigma_deg))
-        mask, a, C = ransac_four_dof(
-            problem.R_sensor,
-            problem.C_gps,
-            problem.world[valid],
-            xy_all[valid],
-            intr.fx,
-            intr.fy,
-            thr,
-            rng=rng,
-        )
-        if mask.sum() < MIN_POINTS[method] + 1:
-            return refused(name, "poor fit", "RANSAC found no consistent subset", notes=notes)
-        seeds = [(problem.R_sensor @ rz(a).T, C)]
-        if method == "known-rotation":
-            # The heading of the sample only served to find outliers; the rotation stays trusted.
-            sel = valid[mask]
-            seeds = [
-                (
-                    problem.R_sensor,
-                    known_rotation_position(
-                        problem.R_sensor, problem.world[sel], xy_all[sel], C0=C
-                    ),
-                )
-            ]
-        if method == "pnp" and len(valid) >= 6:
-            # Tilt may be off too: also sample full 6-DoF minimal poses, keep the larger consensus.
-            alt = _opencv_ransac(problem, valid, xy_all, thr)
-            if alt is not None and alt[0].sum() > mask.sum():
-                mask, seeds = alt[0], [alt[1]]
-        use = valid[mask]
-        ref = None
-        for _ in range(3):
-            ref = _fit(problem, method, problem.world[use], xy_all[use], True, seeds)
-            r, z = reprojection(ref.R, ref.C, problem.world[valid], xy_all[valid], intr.fx, intr.fy)
-            e = np.linalg.norm(r, axis=1)
-            e[~(z > 0)] = np.inf
-            inl_e = e[np.isin(valid, use)]
-            robust_sd = 1.4826 * np.median(inl_e) / 1.1774  # median of a 2D Rayleigh -> sigma
-            t2 = max(3.5 * sig, 3.5 * robust_sd)
-            new = valid[e < t2]
-            seeds = [(ref.R, ref.C)]
-            if len(new) < MIN_POINTS[method] or np.array_equal(new, use):
-                break
-            use = new
-        ref = _fit(problem, method, problem.world[use], xy_all[use], False, seeds)
-        n_out = len(valid) - len(use)
-        if n_out:
-            notes.append(f"{n_out} of {len(valid)} correspondences rejected as outliers")
+        fitted = _robust_fit(problem, method, name, valid, xy_all, rng, notes)
+        if isinstance(fitted, PoseEstimate):
+            return fitted
+        ref, use = fitted
     else:
+        name = method
         use = valid
         ref = _fit(problem, method, problem.world[use], xy_all[use], False)
+    return _gated(problem, method, name, ref, use, notes)
+
+
+def _robust_fit(
+    problem: PoseProblem,
+    method: str,
+    name: str,
+    valid: NDArray,
+    xy_all: NDArray,
+    rng: np.random.Generator | None,
+    notes: list[str],
+) -> tuple[Refined, NDArray] | PoseEstimate:
+    """RANSAC + Huber: the final fit and its inliers (indices into the problem), or the
+    refusal when RANSAC finds no consistent subset. ``xy_all``: every pixel, normalised."""
+    consensus = _consensus(problem, method, valid, xy_all, _ransac_threshold_px(problem), rng)
+    if consensus is None:
+        return refused(name, "poor fit", "RANSAC found no consistent subset", notes=notes)
+    mask, seeds = consensus
+    use, seeds = _huber_reselect(problem, method, valid, xy_all, valid[mask], seeds)
+    ref = _fit(problem, method, problem.world[use], xy_all[use], False, seeds)
+    n_out = len(valid) - len(use)
+    if n_out:
+        notes.append(f"{n_out} of {len(valid)} correspondences rejected as outliers")
+    return ref, use
+
+
+def _ransac_threshold_px(problem: PoseProblem) -> float:
+    """RANSAC inlier threshold (px): 6 pixel sigmas, or wider when the IMU tilt is loose
+    (the 4-DoF samples hold the tilt fixed, so a tilt error shows as a pixel offset)."""
+    sig = problem.pixel_sigma_px
+    fx = problem.intrinsics.fx
+    return max(6.0 * sig, 3.0 * sig + 0.5 * fx * np.radians(problem.tilt_sigma_deg))
+
+
+def _consensus(
+    problem: PoseProblem,
+    method: str,
+    valid: NDArray,
+    xy_all: NDArray,
+    thr: float,
+    rng: np.random.Generator | None,
+) -> tuple[NDArray, list[tuple]] | None:
+    """RANSAC inlier mask over ``valid`` and the seed pose for its refinement (None when the
+    consensus is below the method's minimum + 1)."""
+    intr = problem.intrinsics
+    mask, a, C = ransac_four_dof(
+        problem.R_sensor,
+        problem.C_gps,
+        problem.world[valid],
+        xy_all[valid],
+        intr.fx,
+        intr.fy,
+        thr,
+        rng=rng,
+    )
+    if mask.sum() < MIN_POINTS[method] + 1:
+        return None
+    seeds = [(problem.R_sensor @ rz(a).T, C)]
+    if method == "known-rotation":
+        # The heading of the sample only served to find outliers; the rotation stays trusted.
+        sel = valid[mask]
+        seeds = [
+            (
+                problem.R_sensor,
+                known_rotation_position(problem.R_sensor, problem.world[sel], xy_all[sel], C0=C),
+            )
+        ]
+    if method == "pnp" and len(valid) >= 6:
+        # Tilt may be off too: also sample full 6-DoF minimal poses, keep the larger consensus.
+        alt = _opencv_ransac(problem, valid, xy_all, thr)
+        if alt is not None and alt[0].sum() > mask.sum():
+            mask, seeds = alt[0], [alt[1]]
+    return mask, seeds
+
+
+def _huber_reselect(
+    problem: PoseProblem,
+    method: str,
+    valid: NDArray,
+    xy_all: NDArray,
+    use: NDArray,
+    seeds: list[tuple],
+) -> tuple[NDArray, list[tuple]]:
+    """Up to 3 Huber fits, each re-selecting the inliers among all ``valid`` correspondences;
+    returns the inliers and the last fit's pose as the seed of the final fit."""
+    for _ in range(3):
+        ref = _fit(problem, method, problem.world[use], xy_all[use], True, seeds)
+        new = _inliers_of(problem, ref, valid, use, xy_all)
+        seeds = [(ref.R, ref.C)]
+        if len(new) < MIN_POINTS[method] or np.array_equal(new, use):
+            break
+        use = new
+    return use, seeds
+
+
+def _inliers_of(
+    problem: PoseProblem, ref: Refined, valid: NDArray, use: NDArray, xy_all: NDArray
+) -> NDArray:
+    """The ``valid`` correspondences within 3.5 sigmas of ``ref`` (the larger of the pixel
+    sigma and the robust spread of the current inliers ``use``); behind the camera: out."""
+    intr = problem.intrinsics
+    r, z = reprojection(ref.R, ref.C, problem.world[valid], xy_all[valid], intr.fx, intr.fy)
+    e = np.linalg.norm(r, axis=1)
+    e[~(z > 0)] = np.inf
+    inl_e = e[np.isin(valid, use)]
+    robust_sd = 1.4826 * np.median(inl_e) / 1.1774  # median of a 2D Rayleigh -> sigma
+    t2 = max(3.5 * problem.pixel_sigma_px, 3.5 * robust_sd)
+    return valid[e < t2]
+
+
+def _gated(
+    problem: PoseProblem,
+    method: str,
+    name: str,
+    ref: Refined,
+    use: NDArray,
+    notes: list[str],
+) -> PoseEstimate:
+    """The gates of :func:`gate` (and leave-one-out on few points), plus a note when the
+    correspondences leave fewer than 4 spare equations."""
     est = gate(problem, name, ref, use, notes)
     if est.ok and len(use) <= LOO_MAX_POINTS:
         est = loo_gate(problem, method, est, ref, use)
-    spare = 2 * len(use) - {"known-rotation": 3, "4dof": 4, "pnp": 6}[method]
+    spare = 2 * len(use) - _UNKNOWNS[method]
     if est.ok and spare < 4:
         est.notes.append(
             f"low redundancy: {len(use)} correspondences leave {spare} spare equations for "
