@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline.ar.correct import correct_observation
@@ -25,6 +26,9 @@ from pipeline.ar.estimators import METHODS
 from pipeline.ar.models import Observation, Registrations, load_json_model
 from pipeline.ar.validate import finite, validate_registrations
 from pipeline.io.atomic import write_json_atomic
+
+# Keeps the epilogs' example lines as written.
+_FORMATTER = argparse.RawDescriptionHelpFormatter
 
 
 def register(
@@ -34,7 +38,6 @@ def register(
 
     ``parents`` carries options every subcommand accepts (the main CLI's ``--log-level``).
     """
-    fmt = argparse.RawDescriptionHelpFormatter
     ar = subparsers.add_parser(
         "ar",
         parents=list(parents),
@@ -43,10 +46,19 @@ def register(
         "AR object registrations.",
         epilog="examples:\n  twin ar correct observation.json --method auto\n"
         "  twin ar validate registrations.json --report report.json",
-        formatter_class=fmt,
+        formatter_class=_FORMATTER,
     )
     sub = ar.add_subparsers(dest="ar_command", metavar="{correct,validate,place}")
     sub.required = True
+    _add_correct(sub, parents)
+    _add_validate(sub, parents)
+    _add_place(sub, parents)
+
+
+def _add_correct(
+    sub: argparse._SubParsersAction, parents: Sequence[argparse.ArgumentParser]
+) -> None:
+    """``twin ar correct OBSERVATION [--method] [--geoid] [--twin]``."""
     c = sub.add_parser(
         "correct",
         help="correct a camera's GPS position (and heading) from 2D-3D correspondences",
@@ -56,7 +68,7 @@ def register(
         epilog="examples:\n  twin ar correct observation.json\n"
         "  twin ar correct observation.json --method pnp --geoid /usr/share/proj/egm96_15.gtx\n"
         "  twin ar correct frame-with-mask.json --twin out",
-        formatter_class=fmt,
+        formatter_class=_FORMATTER,
         parents=list(parents),
     )
     c.add_argument("observation", type=Path, help="Observation JSON (see docs/ar.md)")
@@ -74,6 +86,12 @@ def register(
         help="pipeline OUT folder (or its twin/ folder); required for building_mask observations",
     )
     c.set_defaults(func=run_correct)
+
+
+def _add_validate(
+    sub: argparse._SubParsersAction, parents: Sequence[argparse.ArgumentParser]
+) -> None:
+    """``twin ar validate REGISTRATIONS [--twin] [--geoid] [--report]``."""
     v = sub.add_parser(
         "validate",
         help="check AR object registrations (coordinates, three-point fit, overlaps, and "
@@ -82,11 +100,15 @@ def register(
         "fails, 2 unreadable input). Without --twin the twin checks are reported as skipped.",
         epilog="examples:\n  twin ar validate registrations.json --twin out\n"
         "  twin ar validate registrations.json --twin out --report report.json",
-        formatter_class=fmt,
+        formatter_class=_FORMATTER,
         parents=list(parents),
     )
     _registration_args(v)
     v.set_defaults(func=run_validate)
+
+
+def _add_place(sub: argparse._SubParsersAction, parents: Sequence[argparse.ArgumentParser]) -> None:
+    """``twin ar place REGISTRATIONS --twin OUT [--geoid] [--report] [--radius M]``."""
     pl = sub.add_parser(
         "place",
         help="propose, for each failing object, the nearest position that passes",
@@ -96,7 +118,7 @@ def register(
         "input).",
         epilog="examples:\n  twin ar place registrations.json --twin out\n"
         "  twin ar place registrations.json --twin out --radius 30 --report placed.json",
-        formatter_class=fmt,
+        formatter_class=_FORMATTER,
         parents=list(parents),
     )
     _registration_args(pl, twin_required=True)
