@@ -18,6 +18,7 @@ All geometry in the working CRS (metres).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import geopandas as gpd
 import numpy as np
@@ -192,23 +193,75 @@ def resolve_seams(
     if not used:
         out = pd.concat(frames, ignore_index=True) if frames else pd.DataFrame()
         return gpd.GeoDataFrame(out.drop(columns="owned", errors="ignore"))
-    crs = frames[used[0]].crs
-    allf = pd.concat([frames[k] for k in used], ignore_index=True)
-    allf = gpd.GeoDataFrame(allf.drop(columns="owned", errors="ignore"), crs=crs)
-    tile = np.concatenate([np.full(len(frames[k]), k) for k in used])
-    geoms = allf.geometry.to_numpy()
-    core_box = shapely.box(*np.asarray(cores, np.float64).T)
-    win_box = shapely.box(*np.asarray(windows, np.float64).T)
+    fp = _TileFootprints.collect(frames, used, cores, windows)
+    piece, cut = _pieces(fp)  # 1.
+    has_piece = shapely.area(piece) > 0
+    si, sj = _seen_twice(fp)  # 2.
+    group = _seam_groups(piece, has_piece, si, sj)
+    src, parts = _with_spills(fp, piece, has_piece, si, sj)  # 3.
+    has_conf = "confidence" in fp.frame
+    conf = fp.frame["confidence"].to_numpy(float) if has_conf else np.zeros(len(fp.frame))
+    rows, out_geoms, out_conf = _unite_groups(src, parts, group, cut, conf, min_area_m2)  # 4.
+    out = fp.frame.iloc[rows].reset_index(drop=True)
+    walls = share_walls(np.array(out_geoms), wall_gap_m)  # 5.
+    out = gpd.GeoDataFrame(out, geometry=list(walls), crs=fp.frame.crs)
+    if rows:
+        g = out.geometry.to_numpy()
+        out["id"] = building_ids(list(g))  # ties between tiles' outlines settled once, here
+        out["area_m2"] = shapely.area(g).round(2)
+        if has_conf:
+            out["confidence"] = np.round(np.asarray(out_conf), 4)
+    return out
 
-    # 1. pieces: most footprints lie inside their core and stay as they are
+
+@dataclass(frozen=True)
+class _TileFootprints:
+    """Every tile's footprints in one table, with the tile each came from (working CRS, m)."""
+
+    frame: gpd.GeoDataFrame  # the frames' rows, without ``owned``
+    geoms: np.ndarray  # the footprints
+    tile: np.ndarray  # index of each footprint's tile
+    core_box: np.ndarray  # each tile's core, a box
+    win_box: np.ndarray  # each tile's padded window, a box
+
+    @classmethod
+    def collect(
+        cls,
+        frames: Sequence[gpd.GeoDataFrame],
+        used: Sequence[int],
+        cores: Sequence[BBox],
+        windows: Sequence[BBox],
+    ) -> _TileFootprints:
+        """The footprints of the non-empty frames ``used`` (CRS: the first one's)."""
+        allf = pd.concat([frames[k] for k in used], ignore_index=True)
+        allf = gpd.GeoDataFrame(
+            allf.drop(columns="owned", errors="ignore"), crs=frames[used[0]].crs
+        )
+        return cls(
+            frame=allf,
+            geoms=allf.geometry.to_numpy(),
+            tile=np.concatenate([np.full(len(frames[k]), k) for k in used]),
+            core_box=shapely.box(*np.asarray(cores, np.float64).T),
+            win_box=shapely.box(*np.asarray(windows, np.float64).T),
+        )
+
+
+def _pieces(fp: _TileFootprints) -> tuple[np.ndarray, np.ndarray]:
+    """Each footprint's part inside its own tile's core, and which footprints were cut to it
+    (most lie inside their core and stay as they are)."""
+    geoms, tile, core_box = fp.geoms, fp.tile, fp.core_box
     piece = geoms.copy()
     cut = ~shapely.within(geoms, core_box[tile])
     piece[cut] = _polygonal(
         shapely.intersection(geoms[cut], core_box[tile[cut]], grid_size=STITCH_GRID_M)
     )
-    has_piece = shapely.area(piece) > 0
+    return piece, cut
 
-    # 2. the same building in two tiles, compared where both windows look
+
+def _seen_twice(fp: _TileFootprints) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``(si, sj)`` of footprints of two tiles that are one building: compared where
+    both windows look (``SAME_BUILDING_SHARE`` of the smaller one's part seen by both)."""
+    geoms, tile, win_box = fp.geoms, fp.tile, fp.win_box
     i, j = shapely.STRtree(geoms).query(geoms, predicate="intersects")
     pair = (i < j) & (tile[i] != tile[j])
     i, j = i[pair], j[pair]
@@ -216,21 +269,39 @@ def resolve_seams(
     seen_i = shapely.area(shapely.intersection(geoms[i], win_box[tile[j]]))
     seen_j = shapely.area(shapely.intersection(geoms[j], win_box[tile[i]]))
     same = (inter > 0) & (inter >= SAME_BUILDING_SHARE * np.minimum(seen_i, seen_j))
-    si, sj = i[same], j[same]
-    # pieces join only where they meet on the seam: a building that lies in one core keeps
-    # its own tile's outline, even when a neighbour, seeing it at its window's edge, merged it
-    # with a building crossing the seam
+    return i[same], j[same]
+
+
+def _seam_groups(
+    piece: np.ndarray, has_piece: np.ndarray, si: np.ndarray, sj: np.ndarray
+) -> np.ndarray:
+    """Group label of each footprint: pieces of one building joined where they meet on a seam.
+
+    A building that lies in one core keeps its own tile's outline, even when a neighbour,
+    seeing it at its window's edge, merged it with a building crossing the seam.
+    """
     link = has_piece[si] & has_piece[sj]
     link[link] = shapely.dwithin(piece[si[link]], piece[sj[link]], SEAM_TOUCH_M)
-    n = len(geoms)
+    n = len(piece)
     adj = coo_matrix((np.ones(int(link.sum())), (si[link], sj[link])), shape=(n, n))
     _, group = connected_components(adj, directed=False)
+    return group
 
-    # 3. a footprint reaching into a core whose tile has nothing of that building
+
+def _with_spills(
+    fp: _TileFootprints,
+    piece: np.ndarray,
+    has_piece: np.ndarray,
+    si: np.ndarray,
+    sj: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pieces plus, where a footprint reaches into a core whose tile has nothing of that
+    building, its part there. Returns each part's footprint row and the parts."""
+    geoms, tile, core_box = fp.geoms, fp.tile, fp.core_box
     m, c = shapely.STRtree(core_box).query(geoms, predicate="intersects")
     spill = has_piece[m] & (c != tile[m])
     m, c = m[spill], c[spill]
-    n_tiles = len(frames)
+    n_tiles = len(core_box)
     seen_by = np.concatenate([si * n_tiles + tile[sj], sj * n_tiles + tile[si]])
     unseen = ~np.isin(m * n_tiles + c, seen_by)
     m, c = m[unseen], c[unseen]
@@ -238,15 +309,28 @@ def resolve_seams(
     ok = shapely.area(fill) > 0
     src = np.concatenate([np.flatnonzero(has_piece), m[ok]])
     parts = np.concatenate([piece[has_piece], fill[ok]])
+    return src, parts
 
-    # 4. unite each group's pieces; most groups are one untouched outline, kept exactly
+
+def _unite_groups(
+    src: np.ndarray,
+    parts: np.ndarray,
+    group: np.ndarray,
+    cut: np.ndarray,
+    conf: np.ndarray,
+    min_area_m2: float,
+) -> tuple[list[int], list[object], list[float]]:
+    """Each group's parts united on the ``STITCH_GRID_M`` grid, one footprint per polygon of
+    at least ``min_area_m2``; most groups are one untouched outline, kept exactly.
+
+    Returns, per footprint out: the row whose attributes it takes (the largest part's), its
+    geometry and its confidence (area-weighted over the group's parts).
+    """
     g_of = group[src]
     order = np.argsort(g_of, kind="stable")
     src, parts, g_of = src[order], parts[order], g_of[order]
     starts = np.flatnonzero(np.r_[True, g_of[1:] != g_of[:-1]])
     ends = np.r_[starts[1:], len(g_of)]
-    has_conf = "confidence" in allf
-    conf = allf["confidence"].to_numpy(float) if has_conf else np.zeros(len(allf))
     part_area = shapely.area(parts)
     whole = (ends - starts == 1) & ~cut[src[starts]]
     rows = [int(r) for r in src[starts[whole]]]
@@ -262,13 +346,4 @@ def resolve_seams(
         rows += [lead] * int(keep.sum())
         out_geoms += list(polys[keep])
         out_conf += [float(np.average(conf[src[s:e]], weights=w))] * int(keep.sum())
-    out = allf.iloc[rows].reset_index(drop=True)
-    walls = share_walls(np.array(out_geoms), wall_gap_m)
-    out = gpd.GeoDataFrame(out, geometry=list(walls), crs=crs)
-    if rows:
-        g = out.geometry.to_numpy()
-        out["id"] = building_ids(list(g))  # ties between tiles' outlines settled once, here
-        out["area_m2"] = shapely.area(g).round(2)
-        if has_conf:
-            out["confidence"] = np.round(np.asarray(out_conf), 4)
-    return out
+    return rows, out_geoms, out_conf
