@@ -8,7 +8,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -126,38 +127,77 @@ def montpellier_accuracy(
     return out
 
 
-def delft_accuracy(folder: Path, params: PointCloudParams | None = None) -> dict[str, Any]:
-    """nDSM in BGT footprints and ground under them vs a 3 m ring of ground points (AHN3)."""
-    import geopandas as gpd
-    import shapely
-    from rasterio.features import rasterize
+#: Footprints of at most this area (m², EPSG:7415) are sheds and kiosks, left out of the check.
+_MIN_FOOTPRINT_M2 = 20.0
+#: Width of the ring of ground points around each footprint, metres.
+_RING_M = 3.0
 
+
+def delft_accuracy(folder: Path, params: PointCloudParams | None = None) -> dict[str, Any]:
+    """nDSM in BGT footprints and ground under them vs a 3 m ring of ground points (AHN3).
+
+    ``folder`` holds the AHN3 ``*.laz`` tiles (read as EPSG:7415, metres) and the BGT
+    footprints ``bgt_pand.sqlite``; footprints over 20 m² are scored. Returns the ``ndsm`` and
+    ``ground`` summaries (heights in metres), each with its ``pass`` verdict.
+    """
     params = params or PointCloudParams()
     survey = scan_point_clouds(sorted(folder.glob("*.laz")), crs_override="EPSG:7415")
     grid = WorkingGrid.from_bounds(survey.crs, survey.bounds, params.resolution_m)
     r = rasterise_window(survey, grid, Window(0, 0, grid.width, grid.height), params=params)
-    footprints = gpd.read_file(folder / "bgt_pand.sqlite")
-    geoms = shapely.make_valid(footprints.geometry.values)
-    big = shapely.area(geoms) > 20.0
-    geoms = geoms[big]
-    ids = rasterize(
-        [(g, i + 1) for i, g in enumerate(geoms)],
-        out_shape=(grid.height, grid.width),
-        transform=grid.transform,
-        fill=0,
-        dtype="int32",
-    )
-    ndsm = r.dsm - r.dtm
-    n = len(geoms)
-    flat_ids = ids.ravel()
-    inside = flat_ids > 0
-    order = np.argsort(flat_ids[inside], kind="stable")
-    fid = flat_ids[inside][order]
+    geoms = _large_footprints(folder / "bgt_pand.sqlite")
+    cells = _FootprintCells.burn(geoms, grid)
+    ndsm_med = cells.median(r.dsm - r.dtm)
+    ground_med = cells.median(r.dtm)
+    interp_frac = cells.median(r.dtm_interpolated.astype(np.float64))
+    ring_p10 = _ring_ground_p10(survey, geoms, params.ground_classes)
+    return {
+        "ndsm": _ndsm_summary(ndsm_med),
+        "ground": _ground_summary(ground_med, ring_p10, interp_frac),
+    }
 
-    def per_footprint_median(a: np.ndarray) -> np.ndarray:
-        v = a.ravel()[inside][order].astype(np.float64)
+
+def _large_footprints(path: Path) -> np.ndarray:
+    """The valid BGT footprint polygons (EPSG:7415) of more than 20 m², in file order."""
+    import geopandas as gpd
+    import shapely
+
+    footprints = gpd.read_file(path)
+    geoms = shapely.make_valid(footprints.geometry.values)
+    return geoms[shapely.area(geoms) > _MIN_FOOTPRINT_M2]
+
+
+@dataclass(frozen=True, slots=True)
+class _FootprintCells:
+    """The grid cells inside each footprint, grouped by footprint (cell centre inside)."""
+
+    n: int  # footprints
+    inside: np.ndarray  # bool per flat cell: inside some footprint
+    order: np.ndarray  # stable sort of the inside cells by footprint id
+    fid: np.ndarray  # footprint id (1-based) of the sorted inside cells
+
+    @classmethod
+    def burn(cls, geoms: np.ndarray, grid: WorkingGrid) -> _FootprintCells:
+        """Burn footprint ``i`` as id ``i + 1`` on ``grid`` (overlaps: the later wins)."""
+        from rasterio.features import rasterize
+
+        ids = rasterize(
+            [(g, i + 1) for i, g in enumerate(geoms)],
+            out_shape=(grid.height, grid.width),
+            transform=grid.transform,
+            fill=0,
+            dtype="int32",
+        )
+        flat_ids = ids.ravel()
+        inside = flat_ids > 0
+        order = np.argsort(flat_ids[inside], kind="stable")
+        return cls(len(geoms), inside, order, flat_ids[inside][order])
+
+    def median(self, a: np.ndarray) -> np.ndarray:
+        """Median of the finite cells of raster ``a`` in each footprint (NaN where none)."""
+        n = self.n
+        v = a.ravel()[self.inside][self.order].astype(np.float64)
         out = np.full(n, np.nan)
-        bounds = np.searchsorted(fid, np.arange(1, n + 2))
+        bounds = np.searchsorted(self.fid, np.arange(1, n + 2))
         for i in range(n):  # 150 footprints: a loop over footprints, not pixels
             seg = v[bounds[i] : bounds[i + 1]]
             seg = seg[np.isfinite(seg)]
@@ -165,18 +205,21 @@ def delft_accuracy(folder: Path, params: PointCloudParams | None = None) -> dict
                 out[i] = np.median(seg)
         return out
 
-    ndsm_med = per_footprint_median(ndsm)
-    ground_med = per_footprint_median(r.dtm)
-    interp_frac = per_footprint_median(r.dtm_interpolated.astype(np.float64))
 
-    # Ground points in a 3 m ring around each footprint (outside every footprint).
+def _ring_ground_p10(
+    survey: PointCloudSurvey, geoms: np.ndarray, ground_classes: Sequence[int]
+) -> np.ndarray:
+    """10th-percentile height (m) of the ground points in a 3 m ring around each footprint.
+
+    The ring excludes every footprint (a neighbour's roof is no ground); NaN where a ring
+    holds no ground point.
+    """
+    import shapely
+
+    n = len(geoms)
     union = shapely.union_all(geoms)
-    rings = shapely.difference(shapely.buffer(geoms, 3.0), union)
-    gx, gy, gz = [], [], []
-    for chunk in iter_chunks_survey(survey):
-        g = np.isin(chunk.classification, params.ground_classes)
-        gx.append(chunk.x[g]), gy.append(chunk.y[g]), gz.append(chunk.z[g])
-    x, y, z = np.concatenate(gx), np.concatenate(gy), np.concatenate(gz)
+    rings = shapely.difference(shapely.buffer(geoms, _RING_M), union)
+    x, y, z = _ground_points(survey, ground_classes)
     tree = shapely.STRtree(rings)
     pidx, ridx = tree.query(shapely.points(x, y), predicate="within")
     ring_p10 = np.full(n, np.nan)
@@ -187,24 +230,44 @@ def delft_accuracy(folder: Path, params: PointCloudParams | None = None) -> dict
         seg = z[pidx[bounds2[i] : bounds2[i + 1]]]
         if seg.size:
             ring_p10[i] = np.percentile(seg, 10)
+    return ring_p10
+
+
+def _ground_points(
+    survey: PointCloudSurvey, ground_classes: Sequence[int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x, y, z (EPSG:7415, metres) of every point of a ground class in ``survey``."""
+    gx, gy, gz = [], [], []
+    for chunk in iter_chunks_survey(survey):
+        g = np.isin(chunk.classification, ground_classes)
+        gx.append(chunk.x[g]), gy.append(chunk.y[g]), gz.append(chunk.z[g])
+    return np.concatenate(gx), np.concatenate(gy), np.concatenate(gz)
+
+
+def _ndsm_summary(ndsm_med: np.ndarray) -> dict[str, Any]:
+    """Share of footprints whose median nDSM tops 2 m (pass: 95 %)."""
     ok_ndsm = ndsm_med > 2.0
+    return {
+        "footprints_over_20m2": len(ndsm_med),
+        "fraction_ndsm_over_2m": round(float(ok_ndsm.mean()), 4),
+        "median_ndsm_m": round(float(np.nanmedian(ndsm_med)), 2),
+        "pass": bool(ok_ndsm.mean() >= 0.95),
+    }
+
+
+def _ground_summary(
+    ground_med: np.ndarray, ring_p10: np.ndarray, interp_frac: np.ndarray
+) -> dict[str, Any]:
+    """Share of footprints whose median ground is within 0.3 m of its ring's (pass: 90 %)."""
     ground_err = np.abs(ground_med - ring_p10)
     ok_ground = ground_err <= 0.3
     return {
-        "ndsm": {
-            "footprints_over_20m2": n,
-            "fraction_ndsm_over_2m": round(float(ok_ndsm.mean()), 4),
-            "median_ndsm_m": round(float(np.nanmedian(ndsm_med)), 2),
-            "pass": bool(ok_ndsm.mean() >= 0.95),
-        },
-        "ground": {
-            "footprints_with_ring_points": int(np.isfinite(ring_p10).sum()),
-            "fraction_within_0.3m": round(float(ok_ground.mean()), 4),
-            "median_abs_err_m": round(float(np.nanmedian(ground_err)), 3),
-            "p90_abs_err_m": round(float(np.nanpercentile(ground_err, 90)), 3),
-            "median_interpolated_fraction": round(float(np.nanmedian(interp_frac)), 3),
-            "pass": bool(ok_ground.mean() >= 0.90),
-        },
+        "footprints_with_ring_points": int(np.isfinite(ring_p10).sum()),
+        "fraction_within_0.3m": round(float(ok_ground.mean()), 4),
+        "median_abs_err_m": round(float(np.nanmedian(ground_err)), 3),
+        "p90_abs_err_m": round(float(np.nanpercentile(ground_err, 90)), 3),
+        "median_interpolated_fraction": round(float(np.nanmedian(interp_frac)), 3),
+        "pass": bool(ok_ground.mean() >= 0.90),
     }
 
 
