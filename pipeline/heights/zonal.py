@@ -275,6 +275,21 @@ def group_pixels(labels: np.ndarray, n_zones: int, valid: np.ndarray | None = No
     return order, start, count
 
 
+@dataclass(frozen=True, slots=True)
+class _PixelEdges:
+    """Ring edges of the polygons in pixel coordinates (column, row; fractional).
+
+    Each edge runs from its low end ``(xl, yl)`` to its high end ``(xh, yh)``, ``yl <= yh``
+    (low and high in row numbers, which grow downwards on a north-up raster).
+    """
+
+    zone: np.ndarray  # int64: index of the geometry the edge belongs to
+    xl: np.ndarray
+    yl: np.ndarray
+    xh: np.ndarray
+    yh: np.ndarray
+
+
 def _polygon_runs(
     geometries: Sequence[shapely.Geometry] | np.ndarray,
     transform: Affine,
@@ -283,37 +298,66 @@ def _polygon_runs(
     """Scanline runs ``(zone, first flat index, length)`` (int64, sorted by zone); see
     :func:`polygon_pixels` for the rule."""
     height, width = shape
+    edges = _pixel_edges(geometries, transform)
+    if edges is None:
+        return (np.empty(0, np.int64),) * 3
+    zr, x0, x1 = _paired_crossings(edges, height)
+    c0, c1 = _centre_columns(x0, width), _centre_columns(x1, width)
+    # GDAL also burns a horizontal edge lying exactly on a row's centre line (a tie the
+    # half-open rule above leaves out, e.g. the bottom edge of a box through pixel centres).
+    tie = _on_centre_line(edges, height)
+    if tie.any():
+        xa = np.minimum(edges.xl[tie], edges.xh[tie])
+        xb = np.maximum(edges.xl[tie], edges.xh[tie])
+        c0 = np.concatenate([c0, _centre_columns(xa, width)])
+        c1 = np.concatenate([c1, _centre_columns(xb, width)])
+        tie_row = (edges.yl[tie] - 0.5).astype(np.int64)
+        zr = np.concatenate([zr, edges.zone[tie] * np.int64(height) + tie_row])
+    span = np.maximum(c1 - c0, 0)
+    base = (zr % height) * width + c0
+    run_zone = zr // height
+    if tie.any():  # tie spans may repeat pixels already inside: keep each pixel once
+        run_zone, base, span = _single_pixel_runs(run_zone, base, span, height * width)
+    return run_zone, base, span
+
+
+def _pixel_edges(
+    geometries: Sequence[shapely.Geometry] | np.ndarray, transform: Affine
+) -> _PixelEdges | None:
+    """The edges of every ring of every polygon part (None: no polygon vertex at all).
+
+    Missing and empty geometries, and the non-polygon parts of collections, have no edges.
+    """
     geoms = np.asarray(geometries, dtype=object)
     keep = np.flatnonzero(~(shapely.is_missing(geoms) | shapely.is_empty(geoms)))
-    empty = (np.empty(0, np.int64),) * 3
     if keep.size == 0:
-        return empty
+        return None
     parts, part_of = shapely.get_parts(geoms[keep], return_index=True)
     polys = shapely.get_type_id(parts) == 3
     parts, part_of = parts[polys], part_of[polys]
     rings, ring_of = shapely.get_rings(parts, return_index=True)
     xy, vertex_of = shapely.get_coordinates(rings, return_index=True)
     if xy.shape[0] < 2:
-        return empty
+        return None
     inv = ~transform
     px = inv.a * xy[:, 0] + inv.b * xy[:, 1] + inv.c
     py = inv.d * xy[:, 0] + inv.e * xy[:, 1] + inv.f
     same = vertex_of[:-1] == vertex_of[1:]  # consecutive vertices of one (closed) ring
     e0 = np.flatnonzero(same)
     e1 = e0 + 1
-    zone_e = keep[part_of[ring_of[vertex_of[e0]]]]
+    zone = keep[part_of[ring_of[vertex_of[e0]]]]
     lo_is_0 = py[e0] <= py[e1]
     xl, yl = np.where(lo_is_0, px[e0], px[e1]), np.where(lo_is_0, py[e0], py[e1])
     xh, yh = np.where(lo_is_0, px[e1], px[e0]), np.where(lo_is_0, py[e1], py[e0])
-    # Rows whose centre line r + 0.5 lies in [yl, yh): horizontal edges cross none.
-    r0 = np.clip(np.ceil(yl - 0.5), 0, height).astype(np.int64)
-    r1 = np.clip(np.ceil(yh - 0.5), 0, height).astype(np.int64)
-    n_cross = np.maximum(r1 - r0, 0)
-    edge = np.repeat(np.arange(e0.size), n_cross)
-    row = np.repeat(r0 - (np.cumsum(n_cross) - n_cross), n_cross) + np.arange(edge.size)
-    dy = row + 0.5
-    x = (dy - yl[edge]) * (xh[edge] - xl[edge]) / (yh[edge] - yl[edge]) + xl[edge]
-    zr = zone_e[edge] * np.int64(height) + row
+    return _PixelEdges(zone, xl, yl, xh, yh)
+
+
+def _paired_crossings(edges: _PixelEdges, height: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Inside intervals on the row centre lines: ``(zone * height + row, x0, x1)`` per run.
+
+    ``x0 <= x1`` in fractional columns; runs sorted by (zone, row), then by x.
+    """
+    zr, x = _row_crossings(edges, height)
     # Each (polygon, row) holds an even number of crossings (closed rings): pair them in x
     # order. Each edge's rows ascend, so a stable sort on (polygon, row) alone is fast
     # (timsort merges the runs); when every (polygon, row) has exactly two crossings (convex
@@ -331,28 +375,46 @@ def _polygon_runs(
         x = x[order]
         x0, x1 = x[0::2], x[1::2]
         zr = zr[order]
-    c0 = np.clip(np.floor(x0 + 0.5), 0, width).astype(np.int64)
-    c1 = np.clip(np.floor(x1 + 0.5), 0, width).astype(np.int64)
-    zr = zr[0::2]
-    # GDAL also burns a horizontal edge lying exactly on a row's centre line (a tie the
-    # half-open rule above leaves out, e.g. the bottom edge of a box through pixel centres).
-    flat_y = yl == yh
-    tie = flat_y & (yl - 0.5 == np.floor(yl - 0.5)) & (yl - 0.5 >= 0) & (yl - 0.5 < height)
-    if tie.any():
-        xa = np.minimum(xl[tie], xh[tie])
-        xb = np.maximum(xl[tie], xh[tie])
-        c0 = np.concatenate([c0, np.clip(np.floor(xa + 0.5), 0, width).astype(np.int64)])
-        c1 = np.concatenate([c1, np.clip(np.floor(xb + 0.5), 0, width).astype(np.int64)])
-        zr = np.concatenate([zr, zone_e[tie] * np.int64(height) + (yl[tie] - 0.5).astype(np.int64)])
-    span = np.maximum(c1 - c0, 0)
-    base = (zr % height) * width + c0
-    run_zone = zr // height
-    if tie.any():  # tie spans may repeat pixels already inside: keep each pixel once
-        zone, flat = _runs_to_pixels(run_zone, base, span, height * width)
-        key = np.unique(zone.astype(np.int64) * (height * width) + flat)
-        run_zone, base = key // (height * width), key % (height * width)
-        span = np.ones(key.size, np.int64)
-    return run_zone, base, span
+    return zr[0::2], x0, x1
+
+
+def _row_crossings(edges: _PixelEdges, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every edge's crossing of a row centre line: ``(zone * height + row, x)``, edge by edge.
+
+    An edge crosses the rows whose centre line ``r + 0.5`` lies in ``[yl, yh)`` (GDAL's
+    half-open rule: horizontal edges cross none); ``x`` is the fractional column there.
+    """
+    xl, yl, xh, yh = edges.xl, edges.yl, edges.xh, edges.yh
+    r0 = np.clip(np.ceil(yl - 0.5), 0, height).astype(np.int64)
+    r1 = np.clip(np.ceil(yh - 0.5), 0, height).astype(np.int64)
+    n_cross = np.maximum(r1 - r0, 0)
+    edge = np.repeat(np.arange(edges.zone.size), n_cross)
+    row = np.repeat(r0 - (np.cumsum(n_cross) - n_cross), n_cross) + np.arange(edge.size)
+    dy = row + 0.5
+    x = (dy - yl[edge]) * (xh[edge] - xl[edge]) / (yh[edge] - yl[edge]) + xl[edge]
+    return edges.zone[edge] * np.int64(height) + row, x
+
+
+def _centre_columns(x: np.ndarray, width: int) -> np.ndarray:
+    """First column whose centre ``c + 0.5`` lies strictly right of ``x``, clipped to
+    ``0..width``: the columns ``c(x0) .. c(x1) - 1`` have their centres in ``(x0, x1]``."""
+    return np.clip(np.floor(x + 0.5), 0, width).astype(np.int64)
+
+
+def _on_centre_line(edges: _PixelEdges, height: int) -> np.ndarray:
+    """Horizontal edges lying exactly on the centre line of a row of the grid (bool)."""
+    flat_y = edges.yl == edges.yh
+    centre = edges.yl - 0.5
+    return flat_y & (centre == np.floor(centre)) & (centre >= 0) & (centre < height)
+
+
+def _single_pixel_runs(
+    run_zone: np.ndarray, base: np.ndarray, span: np.ndarray, n_pixels: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The runs' pixels once each per zone, as runs of one pixel (sorted by zone, pixel)."""
+    zone, flat = _runs_to_pixels(run_zone, base, span, n_pixels)
+    key = np.unique(zone.astype(np.int64) * n_pixels + flat)
+    return key // n_pixels, key % n_pixels, np.ones(key.size, np.int64)
 
 
 def _runs_to_pixels(
