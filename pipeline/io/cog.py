@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from xml.sax.saxutils import escape
 
@@ -161,62 +162,134 @@ def mosaic_to_cog(
     :func:`use_predictor`) tune the codec.
     """
     width, height = grid.width, grid.height
-    common = dict(
-        crs_wkt=grid.crs,
-        transform=grid.transform,
-        dtype=dtype,
-        bands=bands,
-        nodata=nodata,
-        alpha=alpha,
-        scale=scale,
-        offset=offset,
-    )
+    layout = _BandLayout(grid.crs, dtype, bands, nodata, alpha, scale, offset)
     with atomic_path(out_path) as tmp:
-        base = tmp.with_suffix(".vrt")
-        levels = [
-            tmp.with_name(f"{tmp.stem}.ovr{k}.tif")
-            for k in range(1, len(level_sizes(width, height, min_px=blocksize)) + 1)
-        ]
-        vrt = tmp.with_name(f"{tmp.stem}.full.vrt")
-        if overview_chunks is not None:
-            sizes = level_sizes(width, height, min_px=blocksize)
-            if len(overview_chunks) != len(sizes):
-                raise ValueError(f"{len(overview_chunks)} overview levels given, {len(sizes)} due")
-            levels = [lv.with_suffix(".vrt") for lv in levels]
+        sizes = level_sizes(width, height, min_px=blocksize)
+        files = _MosaicFiles.beside(tmp, len(sizes), prebuilt=overview_chunks is not None)
+        if overview_chunks is not None and len(overview_chunks) != len(sizes):
+            raise ValueError(f"{len(overview_chunks)} overview levels given, {len(sizes)} due")
         try:
             with rasterio.Env(**GDAL_ENV):
-                base.write_text(_vrt_xml(chunks, width=width, height=height, **common))
-                previous = base
-                for k, level in enumerate(levels):
-                    if overview_chunks is None:
-                        build_level(previous, level, nodata=nodata, alpha=alpha, resample=resample)
-                        previous = level
-                        continue
-                    w, h = sizes[k]
-                    level_common = dict(
-                        common, transform=grid.transform * Affine.scale(width / w, height / h)
-                    )
-                    level.write_text(
-                        _vrt_xml(overview_chunks[k], width=w, height=h, **level_common)
-                    )
-                vrt.write_text(
-                    _vrt_xml(chunks, width=width, height=height, overviews=levels, **common)
+                files.base.write_text(layout.vrt(chunks, grid.transform, width, height))
+                if overview_chunks is None:
+                    _build_overviews(files, nodata=nodata, alpha=alpha, resample=resample)
+                else:
+                    _write_overview_vrts(files, overview_chunks, sizes, layout, grid)
+                files.vrt.write_text(
+                    layout.vrt(chunks, grid.transform, width, height, overviews=files.levels)
                 )
-                if predictor is None:
-                    predictor = use_predictor(dtype, compression)
-                level_option = {} if compression_level is None else {"LEVEL": compression_level}
-                rasterio.shutil.copy(
-                    vrt,
+                _copy_to_cog(
+                    files.vrt,
                     tmp,
-                    driver="COG",
-                    COMPRESS=compression.upper(),
-                    PREDICTOR="YES" if predictor else "NO",
-                    BLOCKSIZE=blocksize,
-                    OVERVIEWS="FORCE_USE_EXISTING",
-                    BIGTIFF="IF_SAFER",
-                    NUM_THREADS=1,
-                    **level_option,
+                    compression=compression,
+                    blocksize=blocksize,
+                    compression_level=compression_level,
+                    predictor=use_predictor(dtype, compression) if predictor is None else predictor,
                 )
         finally:
-            for p in (base, vrt, *levels):
-                p.unlink(missing_ok=True)
+            files.unlink()
+
+
+@dataclass(frozen=True, slots=True)
+class _BandLayout:
+    """What every VRT of one mosaic shares: CRS (WKT), band type and count, nodata, alpha,
+    band scale / offset."""
+
+    crs_wkt: str
+    dtype: str
+    bands: int
+    nodata: float | None
+    alpha: bool
+    scale: float | None
+    offset: float | None
+
+    def vrt(
+        self,
+        chunks: Sequence[tuple[Path, tuple[int, int, int, int]]],
+        transform: Affine,
+        width: int,
+        height: int,
+        *,
+        overviews: Sequence[Path] = (),
+    ) -> str:
+        """VRT XML of ``chunks`` on a ``width`` x ``height`` px grid, ``transform`` pixel -> CRS."""
+        # the field names are _vrt_xml's keywords
+        return _vrt_xml(
+            chunks,
+            width=width,
+            height=height,
+            transform=transform,
+            overviews=overviews,
+            **asdict(self),
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class _MosaicFiles:
+    """The side files of one mosaic, beside its temporary COG (all removed at the end)."""
+
+    base: Path  # VRT of the full-resolution chunks, the source of the first overview
+    levels: list[Path]  # overview k = 1, 2, ...: built GeoTIFFs, or VRTs of given chunks
+    vrt: Path  # the full-resolution VRT with the levels as its overviews: the COG's source
+
+    @classmethod
+    def beside(cls, tmp: Path, n_levels: int, *, prebuilt: bool) -> _MosaicFiles:
+        """Names next to ``tmp``; ``prebuilt`` overview levels are VRTs of their chunks."""
+        levels = [tmp.with_name(f"{tmp.stem}.ovr{k}.tif") for k in range(1, n_levels + 1)]
+        if prebuilt:
+            levels = [lv.with_suffix(".vrt") for lv in levels]
+        return cls(tmp.with_suffix(".vrt"), levels, tmp.with_name(f"{tmp.stem}.full.vrt"))
+
+    def unlink(self) -> None:
+        """Remove whichever of the side files exist."""
+        for p in (self.base, self.vrt, *self.levels):
+            p.unlink(missing_ok=True)
+
+
+def _build_overviews(
+    files: _MosaicFiles, *, nodata: float | None, alpha: bool, resample: Resample
+) -> None:
+    """Each overview level downsampled 2x from the one before, starting at the full VRT."""
+    previous = files.base
+    for level in files.levels:
+        build_level(previous, level, nodata=nodata, alpha=alpha, resample=resample)
+        previous = level
+
+
+def _write_overview_vrts(
+    files: _MosaicFiles,
+    overview_chunks: Sequence[Sequence[tuple[Path, tuple[int, int, int, int]]]],
+    sizes: Sequence[tuple[int, int]],
+    layout: _BandLayout,
+    grid: WorkingGrid,
+) -> None:
+    """One VRT per level of its given chunks, on the grid coarsened to that level's size."""
+    for k, level in enumerate(files.levels):
+        w, h = sizes[k]
+        transform = grid.transform * Affine.scale(grid.width / w, grid.height / h)
+        level.write_text(layout.vrt(overview_chunks[k], transform, w, h))
+
+
+def _copy_to_cog(
+    vrt: Path,
+    tmp: Path,
+    *,
+    compression: str,
+    blocksize: int,
+    compression_level: int | None,
+    predictor: bool,
+) -> None:
+    """GDAL's COG driver: tiles of ``blocksize`` px, the VRT's overviews taken as they are."""
+    level_option = {} if compression_level is None else {"LEVEL": compression_level}
+    rasterio.shutil.copy(
+        vrt,
+        tmp,
+        driver="COG",
+        COMPRESS=compression.upper(),
+        PREDICTOR="YES" if predictor else "NO",
+        BLOCKSIZE=blocksize,
+        OVERVIEWS="FORCE_USE_EXISTING",
+        BIGTIFF="IF_SAFER",
+        NUM_THREADS=1,
+        **level_option,
+    )
