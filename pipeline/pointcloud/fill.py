@@ -144,25 +144,59 @@ def tin_interpolate(
     out = np.full(shape, np.nan, dtype=np.float32)
     if px.size < 3:
         return out
-    xy = np.column_stack([px, py]).astype(np.float64)
-    # Coincident points (common at LAS scales): one vertex at their mean height, since Qhull
-    # would keep an arbitrary one of them.
-    xy, inverse = np.unique(xy, axis=0, return_inverse=True)
-    inverse = inverse.ravel()
-    pz = np.bincount(inverse, weights=pz) / np.bincount(inverse)
+    xy, z = _merge_coincident(px, py, pz)
     if xy.shape[0] < 3:
         return out
+    tri = _delaunay(xy, origin_px)
+    if tri is None:
+        return out
+    simplices = tri.simplices
+    vx, vy, vz = xy[simplices, 0], xy[simplices, 1], np.asarray(z, dtype=np.float64)[simplices]
+    _scan_triangles(out, vx, vy, vz)
+    return out
+
+
+#: Candidate cells per batch of the scan conversion: batches bound the candidate arrays (a
+#: hull sliver may span the whole window).
+_BATCH_CELLS = 4_000_000
+
+
+def _merge_coincident(
+    px: np.ndarray, py: np.ndarray, pz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unique (column, row) positions (float64, sorted) and the mean height (m) at each.
+
+    Coincident points are common at LAS scales, and Qhull would keep an arbitrary one of them.
+    """
+    xy = np.column_stack([px, py]).astype(np.float64)
+    xy, inverse = np.unique(xy, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    z = np.bincount(inverse, weights=pz) / np.bincount(inverse)
+    return xy, z
+
+
+def _delaunay(xy: np.ndarray, origin_px: tuple[int, int] | None) -> Delaunay | None:
+    """Delaunay triangulation of ``xy`` (pixels), ties broken by the global position.
+
+    None when Qhull finds no triangle (all points collinear or coincident).
+    """
     if origin_px is not None:
         tri_xy = xy + tie_break_offsets(xy[:, 0] + origin_px[0], xy[:, 1] + origin_px[1])
     else:
         tri_xy = xy
     try:
-        tri = Delaunay(tri_xy)
-    except QhullError:  # all points collinear or coincident
-        return out
-    simplices = tri.simplices
-    vx, vy, vz = xy[simplices, 0], xy[simplices, 1], np.asarray(pz, dtype=np.float64)[simplices]
-    # Cell centres (c + 0.5, r + 0.5) inside each triangle's bounding box.
+        return Delaunay(tri_xy)
+    except QhullError:
+        return None
+
+
+def _scan_triangles(out: np.ndarray, vx: np.ndarray, vy: np.ndarray, vz: np.ndarray) -> None:
+    """Write into ``out`` each triangle's linear interpolation at the cell centres it covers.
+
+    ``vx``, ``vy`` (pixels) and ``vz`` (m) are (triangles, 3) vertex arrays; the candidate
+    cells are those with centres ``(c + 0.5, r + 0.5)`` in each triangle's bounding box.
+    """
+    shape = out.shape
     c0 = np.maximum(np.ceil(vx.min(1) - 0.5), 0).astype(np.int64)
     c1 = np.minimum(np.floor(vx.max(1) - 0.5), shape[1] - 1).astype(np.int64)
     r0 = np.maximum(np.ceil(vy.min(1) - 0.5), 0).astype(np.int64)
@@ -172,10 +206,8 @@ def tin_interpolate(
     tids = np.nonzero(live)[0]
     sizes = nc[tids] * nr[tids]
     flat = out.ravel()
-    # Batches bound the candidate arrays (a hull sliver may span the whole window).
-    batch_limit = 4_000_000
     cuts = np.searchsorted(
-        np.cumsum(sizes), np.arange(batch_limit, sizes.sum() + batch_limit, batch_limit)
+        np.cumsum(sizes), np.arange(_BATCH_CELLS, sizes.sum() + _BATCH_CELLS, _BATCH_CELLS)
     )
     start = 0
     for stop in np.unique(np.minimum(cuts + 1, tids.size)):
@@ -187,17 +219,33 @@ def tin_interpolate(
         k = np.arange(owner.size) - np.repeat(np.cumsum(n) - n, n)
         cc = c0[owner] + k % nc[owner]
         rr = r0[owner] + k // nc[owner]
-        qx, qy = cc + 0.5, rr + 0.5
-        ax, ay = vx[owner, 0], vy[owner, 0]
-        bx, by = vx[owner, 1] - ax, vy[owner, 1] - ay
-        ex, ey = vx[owner, 2] - ax, vy[owner, 2] - ay
-        det = bx * ey - by * ex
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = ((qx - ax) * ey - (qy - ay) * ex) / det
-            v = (bx * (qy - ay) - by * (qx - ax)) / det
-        eps = 1e-9
-        inside = (det != 0) & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
-        za, zb, zc = vz[owner, 0], vz[owner, 1], vz[owner, 2]
-        val = za + u * (zb - za) + v * (zc - za)
+        val, inside = _barycentric(cc + 0.5, rr + 0.5, vx, vy, vz, owner)
         flat[(rr * shape[1] + cc)[inside]] = val[inside]
-    return out
+
+
+def _barycentric(
+    qx: np.ndarray,
+    qy: np.ndarray,
+    vx: np.ndarray,
+    vy: np.ndarray,
+    vz: np.ndarray,
+    owner: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Height at each cell centre ``(qx[i], qy[i])`` (pixels) on triangle ``owner[i]``, and
+    whether the centre lies in it (edges included with 1e-9 slack; never in a flat triangle).
+
+    ``vx``, ``vy``, ``vz``: (triangles, 3) vertex arrays; vertices are gathered per centre
+    one column at a time (no (centres, 3) copies).
+    """
+    ax, ay = vx[owner, 0], vy[owner, 0]
+    bx, by = vx[owner, 1] - ax, vy[owner, 1] - ay
+    ex, ey = vx[owner, 2] - ax, vy[owner, 2] - ay
+    det = bx * ey - by * ex
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = ((qx - ax) * ey - (qy - ay) * ex) / det
+        v = (bx * (qy - ay) - by * (qx - ax)) / det
+    eps = 1e-9
+    inside = (det != 0) & (u >= -eps) & (v >= -eps) & (u + v <= 1 + eps)
+    za, zb, zc = vz[owner, 0], vz[owner, 1], vz[owner, 2]
+    val = za + u * (zb - za) + v * (zc - za)
+    return val, inside
