@@ -38,7 +38,7 @@ import shapely
 
 from pipeline.crosscheck.api import CrosscheckResult
 from pipeline.crosscheck.matching import overlaps
-from pipeline.crosscheck.report import CrosscheckReport
+from pipeline.crosscheck.report import CrosscheckReport, DriftEstimate
 
 KIND_TO_CLASS = {
     "missing": ("detections", "new"),
@@ -120,48 +120,79 @@ def score(
     """
     truth = json.loads(Path(discrepancies_path).read_text())
     entries = truth["discrepancies"]
-    recs = result.records
-    ids = result.report.ids
-    link: dict[str, str] | None = None
-    if truth_buildings is not None:
-        tb = (
-            truth_buildings
-            if isinstance(truth_buildings, gpd.GeoDataFrame)
-            else gpd.read_file(truth_buildings)
-        )
-        link = truth_links(result.buildings, tb)
+    tb = None if truth_buildings is None else _truth_frame(truth_buildings)
+    link = None if tb is None else truth_links(result.buildings, tb)
     out: dict[str, Any] = {"kinds": {}}
     for kind, (side, cls) in KIND_TO_CLASS.items():
-        if kind == "missing":
-            true = {str(b) for e in entries if e["kind"] == kind for b in e["building_ids"]}
-        else:
-            true = {e["record_id"] for e in entries if e["kind"] == kind}
-        if cls == "height_mismatch":
-            pred = set(ids.height_mismatch_records)
-        elif side == "detections":
-            pred = set(ids.detections[cls])
-            if link is not None:
-                pred = {link.get(d, f"det:{d}") for d in pred}
-                # an extended detection claims the building its unrecorded part lies on
-                u = result.unrecorded
-                parts = u[u["match"] == "extended"].rename(columns={"detection_id": "id"})
-                pred |= set(truth_links(parts, tb).values())
-        else:
-            pred = set(ids.records[cls])
-        out["kinds"][kind] = _pr(pred, true)
+        true = _injected(entries, kind)
+        out["kinds"][kind] = _pr(_predicted(result, side, cls, link, tb), true)
     shift = truth.get("records_shift_m", [0.0, 0.0])
-    d = result.report.drift
-    if d.estimated:
-        out["drift_m"] = [d.east_m, d.north_m]
-        out["drift_error_m"] = float(np.hypot(d.east_m - shift[0], d.north_m - shift[1]))
-        inside = (d.east_ci_m[0] <= shift[0] <= d.east_ci_m[1]) and (
-            d.north_ci_m[0] <= shift[1] <= d.north_ci_m[1]
-        )
-        out["drift_ci_contains_shift"] = bool(inside)
+    out.update(_drift_scores(result.report.drift, shift))
     out["records_shift_m"] = shift
-    # offset vectors of correctly found offset records against the injected ones
-    by_id = recs.set_index("record_id")
-    errs = [
+    errs = _offset_vector_errors(result.records, entries)
+    out["offset_vector_error_m_max"] = max(errs) if errs else None
+    return out
+
+
+def _truth_frame(truth_buildings: str | Path | gpd.GeoDataFrame) -> gpd.GeoDataFrame:
+    """The sample's truth footprints: the frame as given, or read from its file."""
+    if isinstance(truth_buildings, gpd.GeoDataFrame):
+        return truth_buildings
+    return gpd.read_file(truth_buildings)
+
+
+def _injected(entries: list[dict[str, Any]], kind: str) -> set[str]:
+    """Ids the sample injected ``kind`` on: truth building ids for ``missing`` (no record to
+    name), record ids otherwise."""
+    if kind == "missing":
+        return {str(b) for e in entries if e["kind"] == kind for b in e["building_ids"]}
+    return {e["record_id"] for e in entries if e["kind"] == kind}
+
+
+def _predicted(
+    result: CrosscheckResult,
+    side: str,
+    cls: str,
+    link: dict[str, str] | None,
+    tb: gpd.GeoDataFrame | None,
+) -> set[str]:
+    """Ids the cross-check put in class ``cls`` of ``side``, in the ids the sample uses."""
+    ids = result.report.ids
+    if cls == "height_mismatch":
+        return set(ids.height_mismatch_records)
+    if side == "records":
+        return set(ids.records[cls])
+    pred = set(ids.detections[cls])
+    if link is None:
+        return pred
+    pred = {link.get(d, f"det:{d}") for d in pred}
+    # an extended detection claims the building its unrecorded part lies on
+    u = result.unrecorded
+    parts = u[u["match"] == "extended"].rename(columns={"detection_id": "id"})
+    pred |= set(truth_links(parts, tb).values())
+    return pred
+
+
+def _drift_scores(drift: DriftEstimate, shift: list[float]) -> dict[str, Any]:
+    """Estimated drift (m), its distance to the injected ``shift`` (m) and whether the
+    confidence intervals hold the shift; nothing when the drift was not estimated."""
+    if not drift.estimated:
+        return {}
+    east_ci, north_ci = drift.east_ci_m, drift.north_ci_m
+    return {
+        "drift_m": [drift.east_m, drift.north_m],
+        "drift_error_m": float(np.hypot(drift.east_m - shift[0], drift.north_m - shift[1])),
+        "drift_ci_contains_shift": bool(
+            (east_ci[0] <= shift[0] <= east_ci[1]) and (north_ci[0] <= shift[1] <= north_ci[1])
+        ),
+    }
+
+
+def _offset_vector_errors(records: gpd.GeoDataFrame, entries: list[dict[str, Any]]) -> list[float]:
+    """Distance (m) between the measured and the injected offset vector of every injected
+    ``offset`` record the cross-check found as ``offset``."""
+    by_id = records.set_index("record_id")
+    return [
         float(
             np.hypot(
                 by_id.at[e["record_id"], "offset_e"] - e["offset_m"][0],
@@ -171,8 +202,6 @@ def score(
         for e in entries
         if e["kind"] == "offset" and by_id.at[e["record_id"], "status"] == "offset"
     ]
-    out["offset_vector_error_m_max"] = max(errs) if errs else None
-    return out
 
 
 def unshifted(geoms: np.ndarray, shift: tuple[float, float]) -> np.ndarray:
