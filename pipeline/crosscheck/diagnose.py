@@ -17,14 +17,17 @@ All geometry in the working CRS (metres). The first applicable cause is reported
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import geopandas as gpd
 import numpy as np
+import pandas as pd
 
 from pipeline.crosscheck.api import CrosscheckResult
-from pipeline.crosscheck.evaluate import KIND_TO_CLASS, truth_links, unshifted
+from pipeline.crosscheck.evaluate import KIND_TO_CLASS, _truth_frame, truth_links, unshifted
 from pipeline.crosscheck.matching import overlaps
 
 #: Below this IoU a 1:1 detection is called a poor outline.
@@ -93,6 +96,23 @@ def _record_buildings(
     return out
 
 
+@dataclass(frozen=True, slots=True)
+class _Evidence:
+    """What an error is judged from, every table keyed by string id."""
+
+    #: truth building id -> the segmentation's view of it (see :func:`_building_views`)
+    views: dict[str, dict[str, Any]]
+    #: record id -> truth building ids it stands for
+    record_buildings: dict[str, list[str]]
+    #: injected kind per record id, or per ``b<building id>`` for a building without record
+    truth_kind: dict[str, str]
+    #: the cross-check's records and detections, indexed by their id
+    records: pd.DataFrame
+    detections: pd.DataFrame
+    #: truth building id -> class (``match``) of the detection linked to it
+    detection_class: dict[str, str]
+
+
 def diagnose(
     result: CrosscheckResult,
     scores: dict[str, Any],
@@ -104,15 +124,19 @@ def diagnose(
     ``scores`` is :func:`pipeline.crosscheck.evaluate.score` run with ``truth_buildings``.
     """
     truth_doc = json.loads(Path(discrepancies_path).read_text())
+    tb = _truth_frame(truth_buildings)
+    ev = _evidence(result, truth_doc, tb.assign(id=tb["id"].astype(str)))
+    return [_error_row(ev, *error) for error in _scored_errors(scores)]
+
+
+def _evidence(
+    result: CrosscheckResult, truth_doc: dict[str, Any], truth: gpd.GeoDataFrame
+) -> _Evidence:
+    """Gather the views, links and injected kinds of the sample ``truth_doc`` describes."""
     shift = tuple(truth_doc.get("records_shift_m", [0.0, 0.0]))
-    tb = (
-        truth_buildings
-        if isinstance(truth_buildings, gpd.GeoDataFrame)
-        else gpd.read_file(truth_buildings)
-    )
-    tb = tb.assign(id=tb["id"].astype(str))
-    views = _building_views(result.buildings, tb)
-    rec_b = _record_buildings(result.records, tb, shift)
+    views = _building_views(result.buildings, truth)
+    rec_b = _record_buildings(result.records, truth, shift)
+    # the sample's own word on which buildings an injected record stands for beats overlap
     for e in truth_doc["discrepancies"]:
         if e["record_id"]:
             rec_b[e["record_id"]] = [str(b) for b in e["building_ids"]]
@@ -121,47 +145,71 @@ def diagnose(
         truth_kind[e["record_id"] or f"b{e['building_ids'][0]}"] = e["kind"]
     recs = result.records.set_index(result.records["record_id"].astype(str))
     dets = result.buildings.set_index(result.buildings["id"].astype(str))
-    link = truth_links(result.buildings, tb)
+    link = truth_links(result.buildings, truth)
     b_to_det_class = {b: dets.at[d, "match"] for d, b in link.items()}
-    rows: list[dict[str, Any]] = []
+    return _Evidence(views, rec_b, truth_kind, recs, dets, b_to_det_class)
+
+
+def _scored_errors(scores: dict[str, Any]) -> Iterator[tuple[str, str, str, str]]:
+    """(kind, side, ``FP``/``FN``, id) of every error in ``scores``, in the scores' order."""
     for kind, v in scores["kinds"].items():
         side = KIND_TO_CLASS[kind][0]
         for err, idlist in (("FP", v["false_positives"]), ("FN", v["false_negatives"])):
             for i in idlist:
-                row: dict[str, Any] = {"kind": kind, "error": err, "id": i}
-                if side == "detections":
-                    if i.startswith("det:"):
-                        d = i[4:]
-                        row["cause"] = "segmentation:false_detection"
-                        row["detail"] = (
-                            f"area {dets.at[d, 'geometry'].area:.0f} m2, "
-                            f"height {dets.at[d, 'height']:.1f} m"
-                        )
-                        rows.append(row)
-                        continue
-                    bids = [i]
-                    row["predicted"] = b_to_det_class.get(i, "-")
-                    row["truth"] = truth_kind.get(f"b{i}", "correct")
-                else:
-                    bids = rec_b.get(i, [])
-                    row["predicted"] = str(recs.at[i, "status"]) if i in recs.index else "-"
-                    if kind == "wrong_height" and i in recs.index:
-                        row["predicted"] += f" dh={recs.at[i, 'height_delta']:.1f}"
-                    row["truth"] = truth_kind.get(i, "correct")
-                bv = [views[b] for b in bids if b in views]
-                causes = [x["cause"] for x in bv if x["cause"] != "ok"]
-                row["cause"] = causes[0] if causes else "crosscheck"
-                if not bids and side == "records" and i in recs.index:
-                    det_id = recs.at[i, "detection_id"]
-                    if isinstance(det_id, str) and det_id:
-                        # a detection on a lot with no building: a tree, a car, a shadow
-                        row["cause"] = "segmentation:false_detection"
-                row["detail"] = (
-                    "; ".join(f"b{b}: {views[b]}" for b in bids if b in views)
-                    or "no truth building"
-                )
-                rows.append(row)
-    return rows
+                yield kind, side, err, i
+
+
+def _error_row(ev: _Evidence, kind: str, side: str, err: str, i: str) -> dict[str, Any]:
+    """The diagnosis of error ``err`` on id ``i`` of ``kind`` (see module docstring)."""
+    row: dict[str, Any] = {"kind": kind, "error": err, "id": i}
+    if side == "detections" and i.startswith("det:"):
+        # scored under its own id: a new detection linked to no truth building
+        row["cause"] = "segmentation:false_detection"
+        row["detail"] = _detection_detail(ev.detections, i[4:])
+        return row
+    if side == "detections":
+        bids = [i]
+        row["predicted"] = ev.detection_class.get(i, "-")
+        row["truth"] = ev.truth_kind.get(f"b{i}", "correct")
+    else:
+        bids = ev.record_buildings.get(i, [])
+        row["predicted"] = _record_prediction(ev.records, kind, i)
+        row["truth"] = ev.truth_kind.get(i, "correct")
+    row["cause"] = _cause(ev, side, i, bids)
+    row["detail"] = (
+        "; ".join(f"b{b}: {ev.views[b]}" for b in bids if b in ev.views) or "no truth building"
+    )
+    return row
+
+
+def _detection_detail(detections: pd.DataFrame, det_id: str) -> str:
+    """Footprint area (m2) and measured height (m) of detection ``det_id``."""
+    return (
+        f"area {detections.at[det_id, 'geometry'].area:.0f} m2, "
+        f"height {detections.at[det_id, 'height']:.1f} m"
+    )
+
+
+def _record_prediction(records: pd.DataFrame, kind: str, record_id: str) -> str:
+    """The record's class, with its height delta (m) for ``wrong_height``; ``-`` if unknown."""
+    if record_id not in records.index:
+        return "-"
+    predicted = str(records.at[record_id, "status"])
+    if kind == "wrong_height":
+        predicted += f" dh={records.at[record_id, 'height_delta']:.1f}"
+    return predicted
+
+
+def _cause(ev: _Evidence, side: str, i: str, bids: list[str]) -> str:
+    """The first non-``ok`` cause of the buildings ``bids``, else the cross-check's own."""
+    causes = [ev.views[b]["cause"] for b in bids if b in ev.views]
+    causes = [c for c in causes if c != "ok"]
+    if not bids and side == "records" and i in ev.records.index:
+        det_id = ev.records.at[i, "detection_id"]
+        if isinstance(det_id, str) and det_id:
+            # a detection on a lot with no building: a tree, a car, a shadow
+            return "segmentation:false_detection"
+    return causes[0] if causes else "crosscheck"
 
 
 def cause_counts(rows: list[dict[str, Any]]) -> dict[str, int]:
