@@ -125,63 +125,109 @@ def part_height(p: RoofPart, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return np.minimum(p.eave + slope * np.clip(np.minimum(du, dv), 0.0, None), p.ridge)
 
 
+@dataclass(frozen=True, slots=True)
+class _Parts:
+    """The drawn roof parts of a building with its storey count and parapet (m)."""
+
+    parts: list[RoofPart]
+    storeys: int
+    parapet_h: float = 0.0
+    parapet_w: float = 0.0
+
+
 def make_roof(fp: Footprint, rng: np.random.Generator) -> Roof:
     """Draw a roof for a footprint: type, heights (3-30 m), parapet, chimneys and units."""
     roof_type = str(rng.choice(ROOF_TYPES, p=_ROOF_P))
     rects = fp.rects
-    pitched = roof_type in ("gable", "hip", "shed")
-    storeys = _storeys(rng, pitched)
+    storeys = _storeys(rng, roof_type in ("gable", "hip", "shed"))
     eave = _eave(storeys, rng)
-    v_all0 = min(r.v0 for r in rects)
-    v_all1 = max(r.v1 for r in rects)
-    parts: list[RoofPart] = []
-    parapet_h = parapet_w = 0.0
+    # the building's extent across the frame (m); taken here so that a footprint without
+    # wings fails before any part is drawn
+    v_extent = (min(r.v0 for r in rects), max(r.v1 for r in rects))
     if roof_type == "flat":
-        parts = [RoofPart(r, "flat", eave, eave, True, 0.0, 1.0) for r in rects]
-        parapet_h = float(rng.uniform(0.4, 1.1))
-        parapet_w = float(rng.uniform(0.25, 0.4))
+        drawn = _flat_parts(rects, storeys, eave, rng)
     elif roof_type in ("gable", "hip"):
-        pitch = np.tan(np.radians(rng.uniform(20.0, 40.0)))
-        for r in rects:
-            along_u = r.length >= r.width
-            half = (r.width if along_u else r.length) / 2
-            if roof_type == "hip":
-                half = min(r.length, r.width) / 2
-            parts.append(RoofPart(r, roof_type, eave, eave + pitch * half, along_u, 0.0, 1.0))
+        drawn = _Parts(_pitched_parts(rects, roof_type, eave, rng), storeys)
     elif roof_type == "shed":
-        rise = np.tan(np.radians(rng.uniform(6.0, 15.0))) * (v_all1 - v_all0)
-        flip = rng.random() < 0.5
-        s0, s1 = (v_all1, v_all0) if flip else (v_all0, v_all1)
-        parts = [RoofPart(r, "shed", eave, eave + rise, True, s0, s1) for r in rects]
-    else:  # multi-level: 2-3 flat parts of different heights
-        if len(rects) == 1:
-            rects = _split_rects(rects[0], int(rng.integers(2, 4)), rng)
-        n_levels = min(len(rects), int(rng.integers(2, 4)))
-        base = min(max(1, storeys - 1), 6)
-        offsets = rng.choice(np.arange(1, 5), size=n_levels - 1, replace=False)
-        levels = [base] + [min(base + int(o), 10) for o in offsets]
-        assign = np.concatenate([np.arange(n_levels), rng.integers(0, n_levels, len(rects))])
-        assign = rng.permutation(assign[: len(rects)])
-        parts = []
-        for r, a in zip(rects, assign, strict=True):
-            z = levels[a] * STOREY_M + 0.5
-            parts.append(RoofPart(r, "flat", z, z, True, 0.0, 1.0))
-        storeys = max(levels)
+        drawn = _Parts(_shed_parts(rects, v_extent, eave, rng), storeys)
+    else:
+        drawn = _multi_level_parts(rects, storeys, rng)
+    parts = drawn.parts
     boxes = _superstructures(parts, roof_type, rng)
-    tops = [p.eave for p in parts]
-    ridges = [p.ridge for p in parts]
-    eave_height = float(min(tops))
-    ridge_height = float(max(ridges)) + (parapet_h if roof_type == "flat" else 0.0)
+    eave_height = float(min(p.eave for p in parts))
+    # a parapet stands above the flat roof's surface
+    ridge_height = float(max(p.ridge for p in parts)) + (
+        drawn.parapet_h if roof_type == "flat" else 0.0
+    )
     return Roof(
         roof_type,
         tuple(parts),
-        parapet_h,
-        parapet_w,
+        drawn.parapet_h,
+        drawn.parapet_w,
         tuple(boxes),
-        storeys,
+        drawn.storeys,
         eave_height,
         ridge_height,
     )
+
+
+def _flat_parts(
+    rects: tuple[Rect, ...], storeys: int, eave: float, rng: np.random.Generator
+) -> _Parts:
+    """Every wing flat at the eave, behind a parapet of 0.4-1.1 m height, 0.25-0.4 m width."""
+    parts = [RoofPart(r, "flat", eave, eave, True, 0.0, 1.0) for r in rects]
+    parapet_h = float(rng.uniform(0.4, 1.1))
+    parapet_w = float(rng.uniform(0.25, 0.4))
+    return _Parts(parts, storeys, parapet_h, parapet_w)
+
+
+def _pitched_parts(
+    rects: tuple[Rect, ...], roof_type: str, eave: float, rng: np.random.Generator
+) -> list[RoofPart]:
+    """Gable or hip parts of one pitch (20-40 degrees) over every wing."""
+    pitch = np.tan(np.radians(rng.uniform(20.0, 40.0)))
+    parts: list[RoofPart] = []
+    for r in rects:
+        along_u = r.length >= r.width  # the ridge runs along the wing's long side
+        half = (r.width if along_u else r.length) / 2
+        if roof_type == "hip":
+            half = min(r.length, r.width) / 2
+        parts.append(RoofPart(r, roof_type, eave, eave + pitch * half, along_u, 0.0, 1.0))
+    return parts
+
+
+def _shed_parts(
+    rects: tuple[Rect, ...],
+    v_extent: tuple[float, float],
+    eave: float,
+    rng: np.random.Generator,
+) -> list[RoofPart]:
+    """One plane of 6-15 degrees across the whole building's ``v_extent`` (m), rising to
+    either side."""
+    v_all0, v_all1 = v_extent
+    rise = np.tan(np.radians(rng.uniform(6.0, 15.0))) * (v_all1 - v_all0)
+    flip = rng.random() < 0.5
+    s0, s1 = (v_all1, v_all0) if flip else (v_all0, v_all1)
+    return [RoofPart(r, "shed", eave, eave + rise, True, s0, s1) for r in rects]
+
+
+def _multi_level_parts(rects: tuple[Rect, ...], storeys: int, rng: np.random.Generator) -> _Parts:
+    """2-3 flat levels of different storey counts over the wings (a single wing is cut in
+    2-3 first); the storey count becomes the highest level's."""
+    if len(rects) == 1:
+        rects = _split_rects(rects[0], int(rng.integers(2, 4)), rng)
+    n_levels = min(len(rects), int(rng.integers(2, 4)))
+    base = min(max(1, storeys - 1), 6)
+    offsets = rng.choice(np.arange(1, 5), size=n_levels - 1, replace=False)
+    levels = [base] + [min(base + int(o), 10) for o in offsets]
+    # every level on at least one wing, the other wings on random levels
+    assign = np.concatenate([np.arange(n_levels), rng.integers(0, n_levels, len(rects))])
+    assign = rng.permutation(assign[: len(rects)])
+    parts = []
+    for r, a in zip(rects, assign, strict=True):
+        z = levels[a] * STOREY_M + 0.5
+        parts.append(RoofPart(r, "flat", z, z, True, 0.0, 1.0))
+    return _Parts(parts, max(levels))
 
 
 def _superstructures(parts: list[RoofPart], roof_type: str, rng: np.random.Generator) -> list[Box]:
