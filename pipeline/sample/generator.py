@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from numbers import Integral, Real
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from pyproj import CRS as ProjCRS
@@ -17,7 +19,7 @@ from scipy import ndimage
 
 from pipeline.errors import CRSError, UserInputError
 from pipeline.io.atomic import make_folder
-from pipeline.sample.dtm import apply_fill, make_fill_groups
+from pipeline.sample.dtm import FillGroup, apply_fill, make_fill_groups
 from pipeline.sample.grid import Grid
 from pipeline.sample.noise import stream_key, value_noise
 from pipeline.sample.ortho import colourise, lambert, sun_vector
@@ -257,6 +259,138 @@ def _shadow_horizon(scene: Scene, grid: Grid) -> tuple[np.ndarray, Grid]:
     return horizon, coarse
 
 
+@dataclass(frozen=True)
+class _Shading:
+    """What every strip's rendering shares: the sun, the shadows' coarse horizon, the blur and
+    the bare-earth fills under buildings."""
+
+    sun: np.ndarray  # unit vector towards the sun (east, north, up)
+    horizon: np.ndarray  # the sun's horizon height (m) on ``coarse``
+    coarse: Grid  # the whole survey at a coarser GSD (m), for the shadow march
+    fills: list[FillGroup]  # bare-earth fills under the buildings, for the DTM
+    sigma_px: float  # Gaussian sigma of the edge blur, in output pixels
+    halo: int  # rows rendered beyond a strip so the blur sees its neighbours
+    key: int  # value-noise stream key of the DSM and DTM noise
+
+
+def _shading(scene: Scene, grid: Grid, seed: int) -> _Shading:
+    """The strip-independent state of :func:`_write_rasters`."""
+    horizon, coarse = _shadow_horizon(scene, grid)
+    fills = make_fill_groups([b.footprint.polygon for b in scene.buildings], scene.terrain)
+    sigma_px = EDGE_BLUR_M / grid.gsd_m
+    return _Shading(
+        sun=sun_vector(scene.sun_azimuth_deg, scene.sun_elevation_deg),
+        horizon=horizon,
+        coarse=coarse,
+        fills=fills,
+        sigma_px=sigma_px,
+        # the blur reaches 3.5 sigma (its truncate); the halo is 4 sigma and 2 rows more
+        halo=int(math.ceil(4 * sigma_px)) + 2,
+        key=stream_key(seed, 200),
+    )
+
+
+class _Writers(NamedTuple):
+    """The three rasters' writers, in the order they are written."""
+
+    ortho: StripWriter
+    dsm: StripWriter
+    dtm: StripWriter
+
+
+@contextmanager
+def _strip_writers(paths: SamplePaths, grid: Grid, pcrs: ProjCRS) -> Iterator[_Writers]:
+    """The orthophoto, DSM and DTM writers (CRS ``pcrs``, on ``grid``): committed together
+    when the body finishes, all aborted (temporary files removed) if anything raises."""
+    rcrs = CRS.from_user_input("{}:{}".format(*pcrs.to_authority()))
+    common = dict(width=grid.width, height=grid.height, crs=rcrs, transform=grid.transform)
+    writers = _Writers(
+        StripWriter(paths.orthophoto, count=4, dtype="uint8", nodata=None, predictor=2,
+                    photometric="RGB", **common),
+        StripWriter(paths.dsm, count=1, dtype="float32", nodata=NODATA, predictor=3, **common),
+        StripWriter(paths.dtm, count=1, dtype="float32", nodata=NODATA, predictor=3, **common),
+    )  # fmt: skip
+    try:
+        yield writers
+        for w in writers:
+            w.commit()
+    except BaseException:
+        for w in writers:
+            w.abort()
+        raise
+
+
+@dataclass(frozen=True)
+class _Strip:
+    """Rows ``r0:r1`` of the survey, rendered and lit, before noise."""
+
+    r0: int
+    r1: int
+    core: Surface  # the rendered surface of the strip's own rows
+    zs: np.ndarray  # the edge-blurred DSM (m) of those rows
+    direct: np.ndarray  # Lambert direct-sun shading of the blurred DSM
+    shadow: np.ndarray  # the cast-shadow fraction
+    covered: np.ndarray  # pixels inside the flight's coverage
+
+
+def _render_strip(
+    scene: Scene, grid: Grid, roofs: list[RoofRaster], shading: _Shading, r0: int, r1: int
+) -> _Strip:
+    """Render rows ``r0:r1`` with a halo, blur the DSM edges like photogrammetry does and light
+    it; the halo rows are cropped away."""
+    n_px, gsd_m = grid.width, grid.gsd_m
+    a, b = max(0, r0 - shading.halo), min(n_px, r1 + shading.halo)
+    surf = render_rows(scene, grid, a, b, roofs)
+    blurred = surf.dsm
+    if shading.sigma_px >= 0.3:
+        blurred = ndimage.gaussian_filter(surf.dsm, shading.sigma_px, mode="nearest", truncate=3.5)
+    direct = lambert(np.pad(blurred, ((1, 1), (0, 0)), mode="edge"), gsd_m, shading.sun)
+    zs = blurred[r0 - a : r1 - a]
+    return _Strip(
+        r0=r0,
+        r1=r1,
+        core=_crop(surf, r0 - a, r1 - a),
+        zs=zs,
+        direct=direct[r0 - a : r1 - a],
+        shadow=shadow_fraction(shading.horizon, shading.coarse, grid, r0, zs),
+        covered=scene.coverage.mask(grid.col_x(0, n_px), grid.row_y(r0, r1)),
+    )
+
+
+def _ortho_bands(scene: Scene, grid: Grid, strip: _Strip, rng: np.random.Generator) -> np.ndarray:
+    """RGBA uint8 bands of the strip; outside the coverage black and transparent."""
+    rgb = colourise(scene, grid, strip.core, strip.direct, strip.shadow, rng)
+    rgb[:, ~strip.covered] = 0
+    alpha = np.where(strip.covered, 255, 0).astype(np.uint8)[None]
+    return np.concatenate([rgb, alpha])
+
+
+def _dsm_band(grid: Grid, strip: _Strip, key: int, rng: np.random.Generator) -> np.ndarray:
+    """The DSM band (float32 m, NODATA outside the coverage): the blurred surface plus
+    smooth and white noise, with lumps on trees."""
+    r0, r1 = strip.r0, strip.r1
+    veg = strip.core.cls == TREE
+    dsm = strip.zs + np.float32(0.03) * value_noise(grid, r0, r1, 0.8, key + 1)
+    dsm += np.float32(0.02) * rng.standard_normal(dsm.shape, dtype=np.float32)
+    lumps = np.float32(0.25) * value_noise(grid, r0, r1, 0.45, key + 2)
+    # drawn for every pixel, trees or not: the DTM's draws that follow do not move with them
+    dsm += np.where(
+        veg, lumps + np.float32(0.1) * rng.standard_normal(dsm.shape, dtype=np.float32), 0
+    )
+    return np.where(strip.covered, dsm, np.float32(NODATA))[None]
+
+
+def _dtm_band(grid: Grid, strip: _Strip, shading: _Shading, rng: np.random.Generator) -> np.ndarray:
+    """The DTM band (float32 m, NODATA outside the coverage): the terrain with the fills under
+    buildings, plus smooth and white noise."""
+    r0, r1 = strip.r0, strip.r1
+    dtm = strip.core.terrain.copy()
+    apply_fill(dtm, grid, r0, shading.fills)
+    dtm += np.float32(0.04) * value_noise(grid, r0, r1, 4.0, shading.key + 3)
+    dtm += np.float32(0.01) * rng.standard_normal(dtm.shape, dtype=np.float32)
+    return np.where(strip.covered, dtm, np.float32(NODATA))[None].astype(np.float32)
+
+
 def _write_rasters(
     paths: SamplePaths,
     scene: Scene,
@@ -266,64 +400,16 @@ def _write_rasters(
     pcrs: ProjCRS,
 ) -> None:
     """Render the orthophoto, DSM and DTM strip by strip (memory bounded by a strip)."""
-    horizon, coarse = _shadow_horizon(scene, grid)
-    fills = make_fill_groups([b.footprint.polygon for b in scene.buildings], scene.terrain)
-    sun = sun_vector(scene.sun_azimuth_deg, scene.sun_elevation_deg)
-    n_px, gsd_m = grid.width, grid.gsd_m
-    rcrs = CRS.from_user_input("{}:{}".format(*pcrs.to_authority()))
-    common = dict(width=n_px, height=n_px, crs=rcrs, transform=grid.transform)
-    writers = [
-        StripWriter(paths.orthophoto, count=4, dtype="uint8", nodata=None, predictor=2,
-                    photometric="RGB", **common),
-        StripWriter(paths.dsm, count=1, dtype="float32", nodata=NODATA, predictor=3, **common),
-        StripWriter(paths.dtm, count=1, dtype="float32", nodata=NODATA, predictor=3, **common),
-    ]  # fmt: skip
-    sigma_px = EDGE_BLUR_M / gsd_m
-    halo = int(math.ceil(4 * sigma_px)) + 2
-    key = stream_key(seed, 200)
-    try:
+    shading = _shading(scene, grid, seed)
+    n_px = grid.width
+    with _strip_writers(paths, grid, pcrs) as writers:
         for r0 in range(0, n_px, STRIP_ROWS):
-            r1 = min(r0 + STRIP_ROWS, n_px)
-            a, b = max(0, r0 - halo), min(n_px, r1 + halo)
-            surf = render_rows(scene, grid, a, b, roofs)
-            blurred = surf.dsm
-            if sigma_px >= 0.3:
-                blurred = ndimage.gaussian_filter(surf.dsm, sigma_px, mode="nearest", truncate=3.5)
-            direct = lambert(np.pad(blurred, ((1, 1), (0, 0)), mode="edge"), gsd_m, sun)
-            core = _crop(surf, r0 - a, r1 - a)
-            zs = blurred[r0 - a : r1 - a]
-            direct = direct[r0 - a : r1 - a]
-            shadow = shadow_fraction(horizon, coarse, grid, r0, zs)
+            strip = _render_strip(scene, grid, roofs, shading, r0, min(r0 + STRIP_ROWS, n_px))
+            # one stream per strip, drawn from in this order: ortho, DSM, DTM
             rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, 7, r0])))
-            covered = scene.coverage.mask(grid.col_x(0, n_px), grid.row_y(r0, r1))
-
-            rgb = colourise(scene, grid, core, direct, shadow, rng)
-            rgb[:, ~covered] = 0
-            alpha = np.where(covered, 255, 0).astype(np.uint8)[None]
-            writers[0].write(r0, np.concatenate([rgb, alpha]))
-
-            veg = core.cls == TREE
-            dsm = zs + np.float32(0.03) * value_noise(grid, r0, r1, 0.8, key + 1)
-            dsm += np.float32(0.02) * rng.standard_normal(dsm.shape, dtype=np.float32)
-            lumps = np.float32(0.25) * value_noise(grid, r0, r1, 0.45, key + 2)
-            dsm += np.where(
-                veg, lumps + np.float32(0.1) * rng.standard_normal(dsm.shape, dtype=np.float32), 0
-            )
-            writers[1].write(r0, np.where(covered, dsm, np.float32(NODATA))[None])
-
-            dtm = core.terrain.copy()
-            apply_fill(dtm, grid, r0, fills)
-            dtm += np.float32(0.04) * value_noise(grid, r0, r1, 4.0, key + 3)
-            dtm += np.float32(0.01) * rng.standard_normal(dtm.shape, dtype=np.float32)
-            writers[2].write(
-                r0, np.where(covered, dtm, np.float32(NODATA))[None].astype(np.float32)
-            )
-        for w in writers:
-            w.commit()
-    except BaseException:
-        for w in writers:
-            w.abort()
-        raise
+            writers.ortho.write(r0, _ortho_bands(scene, grid, strip, rng))
+            writers.dsm.write(r0, _dsm_band(grid, strip, shading.key, rng))
+            writers.dtm.write(r0, _dtm_band(grid, strip, shading, rng))
 
 
 def _write_vectors(
