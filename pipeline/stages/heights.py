@@ -14,7 +14,8 @@ Heights are metres; elevations (``*_z*``) are absolute in the survey's vertical 
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +28,7 @@ from rasterio.windows import from_bounds
 from pipeline.config import Workflow
 from pipeline.constants import WORK_DIR
 from pipeline.errors import UserInputError
-from pipeline.grid import WorkingGrid, make_tiles
+from pipeline.grid import Tile, WorkingGrid, make_tiles
 from pipeline.heights import (
     COLUMNS,
     HeightsParams,
@@ -172,6 +173,89 @@ def heights_join(
     return {"summary": summarise(table)}
 
 
+@dataclass(frozen=True)
+class _Sources:
+    """What the tile tasks read: the buildings layer, the elevation rasters and, when the roof
+    percentiles come from points (:func:`use_roof_points`), the point-cloud survey."""
+
+    buildings: Path
+    #: ``dsm``, ``dtm`` and ``dtm_interpolated`` -> absolute path; None where the run has none.
+    rasters: dict[str, str | None]
+    point_cloud: PointCloudSurvey | None
+    #: The buildings layer, the rasters the run has and the point-cloud files: their content
+    #: keys a tile task's cache.
+    files: tuple[Path, ...]
+
+    @classmethod
+    def of(cls, ctx: StageContext) -> _Sources:
+        buildings = ctx.path("buildings")
+        rasters = {
+            role: str(ctx.path(role)) if role in ctx.artifacts else None
+            for role in ("dsm", "dtm", "dtm_interpolated")
+        }
+        hp = ctx.workflow.stages.heights
+        survey = ctx.survey.point_cloud if use_roof_points(hp, ctx.survey.point_cloud) else None
+        files = (buildings, *(Path(p) for p in rasters.values() if p))
+        if survey is not None:
+            files = (*files, *(Path(f.path) for f in survey.files))
+        return cls(buildings=buildings, rasters=rasters, point_cloud=survey, files=files)
+
+
+def _tile_table(tile: Tile) -> str:
+    """Where a tile task writes its buildings' rows (JSON), relative to the run folder."""
+    return f"{WORK_DIR}/heights/{tile.id}.json"
+
+
+def _tile_task(
+    ctx: StageContext,
+    sources: _Sources,
+    tile: Tile,
+    table: str,
+    params: dict[str, Any],
+) -> TaskSpec:
+    """Measure the buildings whose representative point lies in the tile's core
+    (:func:`heights_tile`)."""
+    grid = ctx.survey.grid
+    return TaskSpec(
+        name=f"tile-{tile.id}",
+        func=heights_tile,
+        kwargs={
+            "buildings": str(sources.buildings),
+            "core_bounds": tile.core_bounds(grid),
+            "grid": grid.to_dict(),
+            "rasters": sources.rasters,
+            "params": params,
+            "out_path": str(ctx.out_dir / table),
+            "point_cloud": sources.point_cloud,
+        },
+        outputs=(table,),
+        inputs=sources.files,
+        params={
+            "core": tile.core_bounds(grid),
+            "grid": grid.to_dict(),
+            "roof_points": sources.point_cloud is not None,
+        },
+    )
+
+
+def _join_task(
+    ctx: StageContext, buildings: Path, tables: Sequence[str], params: dict[str, Any]
+) -> TaskSpec:
+    """Join the tiles' rows to the buildings layer (:func:`heights_join`)."""
+    return TaskSpec(
+        name="join",
+        func=heights_join,
+        kwargs={
+            "buildings": str(buildings),
+            "tables": [str(ctx.out_dir / t) for t in tables],
+            "params": params,
+            "out_path": str(ctx.out_dir / OUTPUT),
+        },
+        outputs=(OUTPUT,),
+        inputs=(buildings, *(ctx.out_dir / t for t in tables)),
+    )
+
+
 class HeightsStage:
     """``buildings`` layer + DSM/DTM -> heights columns (role ``buildings``)."""
 
@@ -189,58 +273,17 @@ class HeightsStage:
         use_roof_points(ctx.workflow.stages.heights, ctx.survey.point_cloud)
 
     def plan(self, ctx: StageContext) -> StagePlan:
-        grid = ctx.survey.grid
-        tiling = ctx.workflow.tiling
+        """One task a tile (no overlap: each building is measured by the tile its
+        representative point falls in), then the join."""
+        sources = _Sources.of(ctx)
+        # one dump, shared by every task's kwargs
         params = ctx.workflow.stages.heights.model_dump(mode="json")
-        buildings = ctx.path("buildings")
-        rasters = {
-            role: str(ctx.path(role)) if role in ctx.artifacts else None
-            for role in ("dsm", "dtm", "dtm_interpolated")
-        }
-        hp = ctx.workflow.stages.heights
-        survey = ctx.survey.point_cloud if use_roof_points(hp, ctx.survey.point_cloud) else None
-        inputs = (buildings, *(Path(p) for p in rasters.values() if p))
-        if survey is not None:
-            inputs = (*inputs, *(Path(f.path) for f in survey.files))
-        tiles = make_tiles(grid, tile_size_m=tiling.tile_size_m, overlap_m=0.0)
-        rel = {t.id: f"{WORK_DIR}/heights/{t.id}.json" for t in tiles}
-        yield [
-            TaskSpec(
-                name=f"tile-{t.id}",
-                func=heights_tile,
-                kwargs={
-                    "buildings": str(buildings),
-                    "core_bounds": t.core_bounds(grid),
-                    "grid": grid.to_dict(),
-                    "rasters": rasters,
-                    "params": params,
-                    "out_path": str(ctx.out_dir / rel[t.id]),
-                    "point_cloud": survey,
-                },
-                outputs=(rel[t.id],),
-                inputs=inputs,
-                params={
-                    "core": t.core_bounds(grid),
-                    "grid": grid.to_dict(),
-                    "roof_points": survey is not None,
-                },
-            )
-            for t in tiles
-        ]
-        results = yield [
-            TaskSpec(
-                name="join",
-                func=heights_join,
-                kwargs={
-                    "buildings": str(buildings),
-                    "tables": [str(ctx.out_dir / r) for r in rel.values()],
-                    "params": params,
-                    "out_path": str(ctx.out_dir / OUTPUT),
-                },
-                outputs=(OUTPUT,),
-                inputs=(buildings, *(ctx.out_dir / r for r in rel.values())),
-            )
-        ]
+        tiles = make_tiles(
+            ctx.survey.grid, tile_size_m=ctx.workflow.tiling.tile_size_m, overlap_m=0.0
+        )
+        tables = {t.id: _tile_table(t) for t in tiles}
+        yield [_tile_task(ctx, sources, t, tables[t.id], params) for t in tiles]
+        results = yield [_join_task(ctx, sources.buildings, list(tables.values()), params)]
         return StageOutput(
             artifacts={"buildings": OUTPUT},
             summary=results[0].payload.get("summary", {}),
