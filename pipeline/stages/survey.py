@@ -18,7 +18,7 @@ from pyproj.aoi import AreaOfInterest
 from pyproj.database import query_utm_crs_info
 from rasterio.warp import calculate_default_transform, transform_bounds
 
-from pipeline.config import Workflow
+from pipeline.config import Inputs, Workflow
 from pipeline.errors import InputDataError, UserInputError
 from pipeline.grid import WorkingGrid
 from pipeline.io.raster import RasterInfo, check_dsm_above_dtm, inspect_raster
@@ -213,15 +213,9 @@ def _scan_point_clouds(workflow: Workflow) -> tuple[PointCloudSurvey | None, Poi
     return survey, params
 
 
-def prepare_survey(workflow: Workflow) -> Survey:
-    """Check every input and fix the working grid; no output is written.
-
-    Raises
-    ------
-    UserInputError
-        A missing, corrupt, unreferenced or implausible input, or inputs that do not overlap.
-    """
-    inputs = workflow.inputs
+def _checked_rasters(inputs: Inputs) -> list[RasterInfo]:
+    """Open and check each GeoTIFF input, in role order, then the DSM against the DTM (a swap
+    or a datum mix-up shows as a DSM below the DTM)."""
     infos = []
     for role in ("orthophoto", "nir", "dsm", "dtm"):
         path = getattr(inputs, role)
@@ -232,28 +226,49 @@ def prepare_survey(workflow: Workflow) -> Survey:
     by_role = {i.role: i for i in infos}
     if "dsm" in by_role and "dtm" in by_role and not inputs.allow_dsm_below_dtm:
         check_dsm_above_dtm(by_role["dsm"], by_role["dtm"])
-    pc, pc_params = _scan_point_clouds(workflow)
-    roles = set(by_role)
+    return infos
+
+
+def _check_ndvi_gate(workflow: Workflow, roles: set[str], pc: PointCloudSurvey | None) -> None:
+    """Refuse a near-infrared image with the NDVI gate on but no red band to pair it with."""
     has_red = "orthophoto" in roles or (pc is not None and pc.has_rgb)
     if "nir" in roles and not has_red and workflow.stages.segment.ndvi_max is not None:
         raise InputDataError(
             "the NDVI gate needs the red band of an orthophoto (or of a coloured point "
             "cloud) beside the near-infrared image; give inputs.orthophoto, or set "
             "stages.segment.ndvi_max: null to use the NIR band as a model channel only",
-            path=inputs.nir,
+            path=workflow.inputs.nir,
             field="inputs.nir",
         )
+
+
+def _other_inputs(inputs: Inputs) -> dict[str, Path]:
+    """The records and registrations files that exist, for the manifest's input list."""
     # the records and registrations are checked by the stages that read them
     # (CrosscheckStage.check, ValidateRegistrationsStage.check), only when those will run
-    others = {
+    return {
         role: path
         for role, path in (("records", inputs.records), ("registrations", inputs.registrations))
         if path is not None and path.is_file()
     }
+
+
+def _projected_working_crs(
+    workflow: Workflow, infos: list[RasterInfo], pc: PointCloudSurvey | None
+) -> ProjCRS:
+    """The working CRS (:func:`_working_crs`), which must be projected: the grid is in metres."""
     crs = _working_crs(workflow, infos, pc)
     if not crs.is_projected:
         raise UserInputError("working CRS is not projected", field="crs")
-    crs_wkt = crs.to_wkt()
+    return crs
+
+
+def _footprints(
+    infos: list[RasterInfo], pc: PointCloudSurvey | None, crs_wkt: str
+) -> dict[str, tuple[BBox, Path]]:
+    """Each input's bounds in the working CRS ``crs_wkt``, with the file to name if they do not
+    overlap (for the point cloud, its first file)."""
+    # 21 points a side: a reprojected edge bows, its corners alone would cut the bulge off
     footprints = {
         i.role: (transform_bounds(i.crs_wkt, crs_wkt, *i.bounds, densify_pts=21), i.path)
         for i in infos
@@ -261,25 +276,47 @@ def prepare_survey(workflow: Workflow) -> Survey:
     if pc is not None:
         box = transform_bounds(pc.crs, crs_wkt, *pc.bounds, densify_pts=21)
         footprints["point_cloud"] = (box, pc.files[0].path)
+    return footprints
+
+
+def _on_grid(pc_params: PointCloudParams, res: float) -> PointCloudParams:
+    """Point-cloud parameters for rasterising on the working grid's ``res`` m cells."""
+    # Rasterise on the grid's cells; a DSM sample radius cannot exceed half a cell.
+    radius = pc_params.dsm_sample_radius_m
+    return pc_params.model_copy(
+        update={
+            "resolution_m": res,
+            "dsm_sample_radius_m": None if radius is None else min(radius, res / 2),
+        }
+    )
+
+
+def prepare_survey(workflow: Workflow) -> Survey:
+    """Check every input and fix the working grid; no output is written.
+
+    The checks run in a fixed order (GeoTIFFs, point clouds, band pairing, CRS, overlap), so a
+    survey with several faults always reports the same one first.
+
+    Raises
+    ------
+    UserInputError
+        A missing, corrupt, unreferenced or implausible input, or inputs that do not overlap.
+    """
+    infos = _checked_rasters(workflow.inputs)
+    pc, pc_params = _scan_point_clouds(workflow)
+    _check_ndvi_gate(workflow, {i.role for i in infos}, pc)
+    others = _other_inputs(workflow.inputs)
+    crs_wkt = _projected_working_crs(workflow, infos, pc).to_wkt()
+    footprints = _footprints(infos, pc, crs_wkt)
     res = _resolution_m(workflow, infos, crs_wkt, pc_params)
     grid = WorkingGrid.from_bounds(
         crs_wkt, _extent(workflow, footprints, crs_wkt), res, origin_m=workflow.grid.origin_m
     )
-    if pc is not None:
-        # Rasterise on the grid's cells; a DSM sample radius cannot exceed half a cell.
-        radius = pc_params.dsm_sample_radius_m
-        pc_params = pc_params.model_copy(
-            update={
-                "resolution_m": res,
-                "dsm_sample_radius_m": None if radius is None else min(radius, res / 2),
-            }
-        )
-    survey = Survey(
+    return Survey(
         rasters={i.role: i for i in infos},
         grid=grid,
         point_cloud=pc,
-        point_cloud_params=pc_params if pc is not None else None,
+        point_cloud_params=None if pc is None else _on_grid(pc_params, res),
         other_inputs=others,
         declared_vertical_crs=_declared_vertical(workflow),
     )
-    return survey
