@@ -118,43 +118,100 @@ def merge_same_material(
     if not len(pairs):
         return labels
     f = sunlit_chroma(labels, rgb, units)
-    a, b = pairs[:, 0], pairs[:, 1]
     same = _chroma_distance(f, pairs, pitched, shadow) < chroma_max
     if pitched is not None:
-        same &= (pitched[a] == pitched[b]) | (pitched[a] < 0) | (pitched[b] < 0)
+        same &= _one_form(pairs, pitched)
         if tilt is not None and tilt_max is not None:
-            flat = (pitched[a] == 0) & (pitched[b] == 0)
-            # NaN tilt (no interior) compares False: never splits a pair
-            same &= ~(flat & (np.linalg.norm(tilt[a] - tilt[b], axis=1) >= tilt_max))
+            same &= ~_tilted_apart(pairs, pitched, tilt, tilt_max)
         if pitched_step is not None:
-            ndsm, step_m = pitched_step
-            check = same & (pitched[a] == 1) & (pitched[b] == 1)
-            if check.any():
-                step = np.zeros(len(pairs))
-                step[check] = edge_steps(labels, ndsm, pairs[check])
-                same &= ~(step >= step_m)  # NaN: no band to compare, merge as before
+            same &= ~_stepped_apart(labels, pairs, pitched, same, pitched_step)
         if ridge is not None and tilt is not None:
-            ndsm, slope_min, cos_max, step_m = ridge
-            same |= ridge_pairs(
-                labels,
-                pairs,
-                ndsm,
-                pitched,
-                tilt,
-                slope_min=slope_min,
-                cos_max=cos_max,
-                step_m=step_m,
-            )
+            same |= _ridge_planes(labels, pairs, pitched, tilt, ridge)
         if rims is not None:
-            measure, rim_min, step_m = rims
-            check = same & (pitched[a] == 0) & (pitched[b] == 0)
-            if check.any():
-                keep = np.zeros(len(f), bool)
-                keep[a[check]] = keep[b[check]] = True
-                rim, roof = measure(keep)
-                ringed = (rim[a] >= rim_min) | (rim[b] >= rim_min)  # NaN: no ring, no parapet
-                same &= ~(check & (np.abs(roof[a] - roof[b]) >= step_m) & ringed)
+            same &= ~_parapet_apart(pairs, pitched, same, rims, len(f))
     return merge_pairs(labels, pairs[same])
+
+
+def _one_form(pairs: np.ndarray, pitched: np.ndarray) -> np.ndarray:
+    """bool per touching pair: both parts have one roof form (``pitched`` from
+    :func:`roof_forms`), or either form is unknown (-1)."""
+    a, b = pairs[:, 0], pairs[:, 1]
+    return (pitched[a] == pitched[b]) | (pitched[a] < 0) | (pitched[b] < 0)
+
+
+def _tilted_apart(
+    pairs: np.ndarray, pitched: np.ndarray, tilt: np.ndarray, tilt_max: float
+) -> np.ndarray:
+    """bool per touching pair: two flat parts whose (n, 2) tilts (m/m) differ by ``tilt_max``
+    or more: a shed against a flat level, not two parallel levels of one building."""
+    a, b = pairs[:, 0], pairs[:, 1]
+    flat = (pitched[a] == 0) & (pitched[b] == 0)
+    # NaN tilt (no interior) compares False: never splits a pair
+    return flat & (np.linalg.norm(tilt[a] - tilt[b], axis=1) >= tilt_max)
+
+
+def _stepped_apart(
+    labels: np.ndarray,
+    pairs: np.ndarray,
+    pitched: np.ndarray,
+    same: np.ndarray,
+    pitched_step: tuple[np.ndarray, float],
+) -> np.ndarray:
+    """bool per touching pair: two pitched parts about to merge (``same``) whose roofs step by
+    ``step_m`` (m) or more across their shared edge (:func:`edge_steps` on ``ndsm``, m): a
+    wall between two buildings, which one pitched roof does not have."""
+    ndsm, step_m = pitched_step
+    a, b = pairs[:, 0], pairs[:, 1]
+    check = same & (pitched[a] == 1) & (pitched[b] == 1)
+    if not check.any():
+        return np.zeros(len(pairs), bool)
+    step = np.zeros(len(pairs))  # edge_steps reads bands along the edges: only where needed
+    step[check] = edge_steps(labels, ndsm, pairs[check])
+    return step >= step_m  # NaN: no band to compare, merge as before
+
+
+def _ridge_planes(
+    labels: np.ndarray,
+    pairs: np.ndarray,
+    pitched: np.ndarray,
+    tilt: np.ndarray,
+    ridge: tuple[np.ndarray, float, float, float],
+) -> np.ndarray:
+    """bool per touching pair: the two planes of one gable or hip roof (:func:`ridge_pairs`
+    with ``ridge = (ndsm, slope_min, cos_max, step_m)``), which merge whatever their colours."""
+    ndsm, slope_min, cos_max, step_m = ridge
+    return ridge_pairs(
+        labels,
+        pairs,
+        ndsm,
+        pitched,
+        tilt,
+        slope_min=slope_min,
+        cos_max=cos_max,
+        step_m=step_m,
+    )
+
+
+def _parapet_apart(
+    pairs: np.ndarray,
+    pitched: np.ndarray,
+    same: np.ndarray,
+    rims: tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float, float],
+    n: int,
+) -> np.ndarray:
+    """bool per touching pair: two flat parts about to merge (``same``) whose roofs lie
+    ``step_m`` (m) or more apart, either ringed by a parapet of ``rim_min`` (m) or more
+    (``rims = (measure, rim_min, step_m)``, see :func:`merge_same_material`; ``n`` labels)."""
+    measure, rim_min, step_m = rims
+    a, b = pairs[:, 0], pairs[:, 1]
+    check = same & (pitched[a] == 0) & (pitched[b] == 0)
+    if not check.any():
+        return np.zeros(len(pairs), bool)
+    keep = np.zeros(n, bool)  # measuring rings is costly: only the parts of these pairs
+    keep[a[check]] = keep[b[check]] = True
+    rim, roof = measure(keep)
+    ringed = (rim[a] >= rim_min) | (rim[b] >= rim_min)  # NaN: no ring, no parapet
+    return check & (np.abs(roof[a] - roof[b]) >= step_m) & ringed
 
 
 def merge_wrapped(labels: np.ndarray, share_min: float) -> np.ndarray:
