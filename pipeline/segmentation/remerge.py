@@ -11,6 +11,7 @@ one form). With imagery, instances are first cut along roof-colour edges
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,6 +25,8 @@ from pipeline.segmentation.labels import (
 )
 from pipeline.segmentation.params import SegmentParams
 from pipeline.segmentation.roofs import edge_steps, parapet_rims, ridge_pairs, roof_forms
+
+_RGB = ("red", "green", "blue")  # the imagery layers the colour split and re-merges read
 
 
 def _chroma_distance(
@@ -308,61 +311,28 @@ def merge_building_parts(
     are returned unchanged. ``native_ndsm``: the nDSM on the (finer) grid ``labels`` were
     resampled from, for ``merge_parapet_m`` (:func:`parapet_rims`).
     """
-    if not all(c in layers for c in ("red", "green", "blue")):
+    if not all(c in layers for c in _RGB):
         return labels
-    rgb = np.stack([layers[c] for c in ("red", "green", "blue")])
+    rgb = np.stack([layers[c] for c in _RGB])
     if params.split_chroma_step is not None and gsd_m is not None:
         labels = split_on_colour_edges(
             labels, rgb, gsd_m, params.split_chroma_step, params.min_area_m2
         )
     if params.merge_chroma_max is not None:
-        pitched = tilt = None
-        if params.merge_pitch_slope is not None and gsd_m is not None and "ndsm" in layers:
-            interior = part_interior(labels)  # both tests read the parts' interiors
-            pitched, tilt = roof_forms(
-                labels,
-                layers["ndsm"],
-                gsd_m,
-                params.merge_pitch_slope,
-                tilt=params.merge_tilt_max is not None,
-                interior=interior,
-            )
-        shadow = None
-        if params.merge_shadow_ratio is not None and pitched is not None:
-            tint, b90 = shadow_tint(labels, rgb, pitched, interior=interior)
-            if tint is not None:
-                z_mean = mean_by_label(labels, np.asarray(layers["ndsm"])[None])[:, 0]
-                shadow = (tint, b90, z_mean, params.merge_shadow_ratio)
-        units = None  # rooftop structures are not the roof's material
-        if "ndsm" in layers and params.split_step_m is not None:
-            units = (layers["ndsm"], params.split_step_m)
-        ridge = None
-        if pitched is not None and None not in (params.merge_ridge_cos, params.split_step_m):
-            slope = params.merge_pitch_slope
-            ridge = (layers["ndsm"], slope, params.merge_ridge_cos, params.split_step_m)
-        rims = None
-        if pitched is not None and params.merge_parapet_m is not None and gsd_m is not None:
-            z_native = layers["ndsm"] if native_ndsm is None else native_ndsm
-
-            def measure(keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                return parapet_rims(labels, z_native, interior, gsd_m, tilt, keep=keep)
-
-            rims = (measure, params.merge_parapet_m, params.merge_parapet_step_m)
-        pitched_step = None
-        if pitched is not None and params.merge_pitched_step_m is not None:
-            pitched_step = (layers["ndsm"], params.merge_pitched_step_m)
+        cues = _MaterialCues.of(labels, layers, rgb, params, gsd_m, native_ndsm)
+        # looked up in the module at call time: bench/remerge_probe.py wraps it
         labels = merge_same_material(
             labels,
             rgb,
             params.merge_chroma_max,
-            pitched,
-            tilt,
+            cues.pitched,
+            cues.tilt,
             params.merge_tilt_max,
-            shadow,
-            ridge,
-            units,
-            rims,
-            pitched_step,
+            cues.shadow,
+            cues.ridge,
+            cues.units,
+            cues.rims,
+            cues.pitched_step,
         )
     if params.merge_wrapped_share is not None:
         labels = merge_wrapped(labels, params.merge_wrapped_share)
@@ -371,3 +341,157 @@ def merge_building_parts(
     if levels is not None:
         labels = merge_lone_levels(labels, levels)
     return labels
+
+
+@dataclass(frozen=True)
+class _RoofForms:
+    """The parts' roof forms (:func:`roof_forms`), and the interiors they were read from."""
+
+    pitched: np.ndarray  # (n,) per label: 1 pitched, 0 flat, -1 unknown
+    tilt: np.ndarray | None  # (n, 2) per label, m/m; None without merge_tilt_max
+    interior: np.ndarray  # bool (H, W), part_interior of the labels
+
+    @classmethod
+    def of(
+        cls,
+        labels: np.ndarray,
+        layers: dict[str, np.ndarray],
+        params: SegmentParams,
+        gsd_m: float | None,
+    ) -> _RoofForms | None:
+        """The forms, or None without ``merge_pitch_slope``, ``gsd_m`` (m/px) or an nDSM."""
+        if params.merge_pitch_slope is None or gsd_m is None or "ndsm" not in layers:
+            return None
+        interior = part_interior(labels)  # both tests read the parts' interiors
+        pitched, tilt = roof_forms(
+            labels,
+            layers["ndsm"],
+            gsd_m,
+            params.merge_pitch_slope,
+            tilt=params.merge_tilt_max is not None,
+            interior=interior,
+        )
+        return cls(pitched, tilt, interior)
+
+
+@dataclass(frozen=True)
+class _ParapetMeasure:
+    """``measure(keep)`` of :func:`merge_same_material`'s ``rims``: :func:`parapet_rims` of
+    the parts on the native nDSM grid (m), for the labels flagged in ``keep``."""
+
+    labels: np.ndarray
+    native_ndsm: np.ndarray  # metres, the grid ``labels`` were resampled from
+    interior: np.ndarray
+    gsd_m: float  # metres per pixel of ``labels``
+    tilt: np.ndarray | None
+
+    def __call__(self, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return parapet_rims(
+            self.labels, self.native_ndsm, self.interior, self.gsd_m, self.tilt, keep=keep
+        )
+
+
+@dataclass(frozen=True)
+class _MaterialCues:
+    """:func:`merge_same_material`'s optional arguments as :func:`merge_building_parts`
+    derives them from ``params`` and the layers; None: that test is off."""
+
+    pitched: np.ndarray | None = None
+    tilt: np.ndarray | None = None
+    shadow: tuple[np.ndarray, np.ndarray, np.ndarray, float] | None = None
+    ridge: tuple[np.ndarray, float, float, float] | None = None
+    units: tuple[np.ndarray, float] | None = None
+    rims: tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float, float] | None = None
+    pitched_step: tuple[np.ndarray, float] | None = None
+
+    @classmethod
+    def of(
+        cls,
+        labels: np.ndarray,
+        layers: dict[str, np.ndarray],
+        rgb: np.ndarray,
+        params: SegmentParams,
+        gsd_m: float | None,
+        native_ndsm: np.ndarray | None,
+    ) -> _MaterialCues:
+        units = _rooftop_units(layers, params)
+        forms = _RoofForms.of(labels, layers, params, gsd_m)
+        if forms is None:  # every other test compares the parts' forms
+            return cls(units=units)
+        return cls(
+            pitched=forms.pitched,
+            tilt=forms.tilt,
+            shadow=_cast_shadow(labels, layers, rgb, params, forms),
+            ridge=_ridge_test(layers, params),
+            units=units,
+            rims=_parapet_test(labels, layers, params, gsd_m, native_ndsm, forms),
+            pitched_step=_pitched_step_test(layers, params),
+        )
+
+
+def _cast_shadow(
+    labels: np.ndarray,
+    layers: dict[str, np.ndarray],
+    rgb: np.ndarray,
+    params: SegmentParams,
+    forms: _RoofForms,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """``shadow`` of :func:`merge_same_material`: the survey's shadow tint, per label the 90th
+    percentile brightness and mean nDSM height (m), and ``merge_shadow_ratio``; None when off
+    or when the flat parts give no tint (:func:`shadow_tint`)."""
+    if params.merge_shadow_ratio is None:
+        return None
+    tint, b90 = shadow_tint(labels, rgb, forms.pitched, interior=forms.interior)
+    if tint is None:
+        return None
+    z_mean = mean_by_label(labels, np.asarray(layers["ndsm"])[None])[:, 0]
+    return (tint, b90, z_mean, params.merge_shadow_ratio)
+
+
+def _rooftop_units(
+    layers: dict[str, np.ndarray], params: SegmentParams
+) -> tuple[np.ndarray, float] | None:
+    """``units`` of :func:`merge_same_material`: the nDSM (m) and ``split_step_m``, so that
+    rooftop structures are not taken for the roof's material; None without either."""
+    if "ndsm" in layers and params.split_step_m is not None:
+        return (layers["ndsm"], params.split_step_m)
+    return None
+
+
+def _ridge_test(
+    layers: dict[str, np.ndarray], params: SegmentParams
+) -> tuple[np.ndarray, float, float, float] | None:
+    """``ridge`` of :func:`merge_same_material`: the nDSM (m), ``merge_pitch_slope``,
+    ``merge_ridge_cos`` and ``split_step_m``; None without the latter two."""
+    if None in (params.merge_ridge_cos, params.split_step_m):
+        return None
+    slope = params.merge_pitch_slope
+    return (layers["ndsm"], slope, params.merge_ridge_cos, params.split_step_m)
+
+
+def _parapet_test(
+    labels: np.ndarray,
+    layers: dict[str, np.ndarray],
+    params: SegmentParams,
+    gsd_m: float | None,
+    native_ndsm: np.ndarray | None,
+    forms: _RoofForms,
+) -> tuple[Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], float, float] | None:
+    """``rims`` of :func:`merge_same_material`: the parapet measure on ``native_ndsm`` (the
+    model grid's nDSM without it, m), ``merge_parapet_m`` and ``merge_parapet_step_m``; None
+    without ``merge_parapet_m`` or ``gsd_m``."""
+    if params.merge_parapet_m is None or gsd_m is None:
+        return None
+    z_native = layers["ndsm"] if native_ndsm is None else native_ndsm
+    measure = _ParapetMeasure(labels, z_native, forms.interior, gsd_m, forms.tilt)
+    return (measure, params.merge_parapet_m, params.merge_parapet_step_m)
+
+
+def _pitched_step_test(
+    layers: dict[str, np.ndarray], params: SegmentParams
+) -> tuple[np.ndarray, float] | None:
+    """``pitched_step`` of :func:`merge_same_material`: the nDSM (m) and
+    ``merge_pitched_step_m``; None without the latter."""
+    if params.merge_pitched_step_m is None:
+        return None
+    return (layers["ndsm"], params.merge_pitched_step_m)
