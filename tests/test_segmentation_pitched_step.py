@@ -3,8 +3,13 @@ between them are two buildings; the parts of one continuous pitched roof stay on
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
 
+import numpy as np
+import pytest
+
+from pipeline.config import load_workflow
+from pipeline.errors import WorkflowError
 from pipeline.segmentation.instances import label_instances
 from pipeline.segmentation.labels import touching_pairs
 from pipeline.segmentation.params import SegmentParams
@@ -89,3 +94,17 @@ def test_parts_without_a_band_merge_as_before() -> None:
     pitched = np.array([-1, 1, 1])
     out = merge_same_material(lab, rgb, 0.02, pitched, pitched_step=(ndsm, 2.5))
     assert out[5, 5] == out[5, 10] > 0
+
+
+def test_a_step_of_zero_or_less_is_refused_naming_the_key(tmp_path: Path) -> None:
+    """A step of 0 would part every two touching pitched roofs (each step is >= 0): a
+    workflow asking for it gets an error naming the file and the key, not a silent split."""
+    wf = tmp_path / "wf.yaml"
+    wf.write_text(
+        "inputs: {dsm: d.tif, dtm: t.tif}\nstages:\n  segment: {merge_pitched_step_m: 0}\n"
+    )
+    with pytest.raises(WorkflowError) as err:
+        load_workflow(wf)
+    assert f"{wf}: stages.segment.merge_pitched_step_m: Input should be greater than 0" in str(
+        err.value
+    )

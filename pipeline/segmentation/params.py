@@ -151,6 +151,7 @@ class SegmentParams(BaseModel):
     )
     merge_pitched_step_m: float | None = Field(
         2.5,
+        gt=0,
         description="With merge_pitch_slope: two touching pitched parts whose roofs step by "
         "this much (m) across their shared edge (median nDSM of each part 2 model pixels from "
         "it) do not re-merge by material: one pitched roof is continuous, so a wall between "

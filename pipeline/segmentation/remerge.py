@@ -170,7 +170,7 @@ def _stepped_apart(
         return np.zeros(len(pairs), bool)
     step = np.zeros(len(pairs))  # edge_steps reads bands along the edges: only where needed
     step[check] = edge_steps(labels, ndsm, pairs[check])
-    return step >= step_m  # NaN: no band to compare, merge as before
+    return check & (step >= step_m)  # NaN: no band to compare, merge as before
 
 
 def _ridge_planes(
