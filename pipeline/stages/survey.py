@@ -189,15 +189,14 @@ def _extent(workflow: Workflow, footprints: dict[str, tuple[BBox, Path]], crs_wk
             max(v[2] for v in values),
             max(v[3] for v in values),
         )
-    box = values[0]
-    for v in values[1:]:
-        nxt = _intersect(box, v)
-        if nxt is None:
-            raise InputDataError(
-                "the inputs have no area in common", path=next(iter(footprints.values()))[1]
-            )
-        box = nxt
-    return box
+    # boxes that overlap two by two (checked above) share an area: per axis, the largest
+    # lower bound lies below the smallest upper bound
+    return (
+        max(v[0] for v in values),
+        max(v[1] for v in values),
+        min(v[2] for v in values),
+        min(v[3] for v in values),
+    )
 
 
 def _scan_point_clouds(workflow: Workflow) -> tuple[PointCloudSurvey | None, PointCloudParams]:
