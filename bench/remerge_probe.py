@@ -102,7 +102,7 @@ def _merge_same_material(
                 "seed": _WINDOW["seed"],
                 "truth": [int(owner[a]), int(owner[b])],
                 "joined": (min(a, b), max(a, b)) in merged,
-                "flat": pitched is not None and pitched[a] == 0 and pitched[b] == 0,
+                "flat": bool(pitched is not None and pitched[a] == 0 and pitched[b] == 0),
                 "chroma": float(np.linalg.norm(chroma[a] - chroma[b])),
                 "brightness": float(abs(np.log(max(b90[a], 1.0) / max(b90[b], 1.0)))),
             }
