@@ -332,7 +332,8 @@ def pipeline_accuracy(
             )  # fmt: skip
         secs = time.perf_counter() - t0
         res = load_result(sdir / "out")
-        disc, truth_b = sdir / "truth" / "discrepancies.json", sdir / "truth" / "buildings.geojson"
+        disc = sdir / "truth" / "discrepancies.json"
+        truth_b = gpd.read_file(sdir / "truth" / "buildings.geojson")  # read once, for both
         s = score(res, disc, truth_b)
         rows = diagnose(res, s, disc, truth_b)
         for r in rows:

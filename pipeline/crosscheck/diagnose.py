@@ -27,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from pipeline.crosscheck.api import CrosscheckResult
-from pipeline.crosscheck.evaluate import KIND_TO_CLASS, _truth_frame, truth_links, unshifted
+from pipeline.crosscheck.evaluate import KIND_TO_CLASS, truth_frame, truth_links, unshifted
 from pipeline.crosscheck.matching import overlaps
 
 #: Below this IoU a 1:1 detection is called a poor outline.
@@ -124,7 +124,7 @@ def diagnose(
     ``scores`` is :func:`pipeline.crosscheck.evaluate.score` run with ``truth_buildings``.
     """
     truth_doc = json.loads(Path(discrepancies_path).read_text())
-    tb = _truth_frame(truth_buildings)
+    tb = truth_frame(truth_buildings)
     ev = _evidence(result, truth_doc, tb.assign(id=tb["id"].astype(str)))
     return [_error_row(ev, *error) for error in _scored_errors(scores)]
 

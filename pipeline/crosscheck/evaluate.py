@@ -120,7 +120,7 @@ def score(
     """
     truth = json.loads(Path(discrepancies_path).read_text())
     entries = truth["discrepancies"]
-    tb = None if truth_buildings is None else _truth_frame(truth_buildings)
+    tb = None if truth_buildings is None else truth_frame(truth_buildings)
     link = None if tb is None else truth_links(result.buildings, tb)
     out: dict[str, Any] = {"kinds": {}}
     for kind, (side, cls) in KIND_TO_CLASS.items():
@@ -134,8 +134,9 @@ def score(
     return out
 
 
-def _truth_frame(truth_buildings: str | Path | gpd.GeoDataFrame) -> gpd.GeoDataFrame:
-    """The sample's truth footprints: the frame as given, or read from its file."""
+def truth_frame(truth_buildings: str | Path | gpd.GeoDataFrame) -> gpd.GeoDataFrame:
+    """The sample's truth footprints (``truth/buildings.geojson``, survey CRS): the frame as
+    given, or read from its file."""
     if isinstance(truth_buildings, gpd.GeoDataFrame):
         return truth_buildings
     return gpd.read_file(truth_buildings)
