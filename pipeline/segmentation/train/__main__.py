@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from pipeline.segmentation.card import ChannelNorm, ModelCard, Provenance, write_card
-from pipeline.segmentation.train.data import Scene, make_scene
+from pipeline.segmentation.train.data import Scene, make_scene, parse_seeds
 from pipeline.segmentation.train.unet import UNet
 
 NORMS = {
@@ -94,15 +94,6 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _seeds(spec: str) -> list[int]:
-    """``"1000-1039,1900"`` -> the seeds it names."""
-    out: list[int] = []
-    for part in spec.split(","):
-        lo, _, hi = part.partition("-")
-        out += list(range(int(lo), int(hi or lo) + 1))
-    return out
-
-
 def _train(
     model: nn.Module,
     train: list[Scene],
@@ -178,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         np.array([NORMS[n][1] for n in names], np.float32)[:, None, None],
     )
     t0 = time.perf_counter()
-    train_seeds, val_seeds = _seeds(a.train_seeds), _seeds(a.val_seeds)
+    train_seeds, val_seeds = parse_seeds(a.train_seeds), parse_seeds(a.val_seeds)
     train = [make_scene(s, a.cache, names, a.gsd_m, extent_m=a.extent_m) for s in train_seeds]
     val = [make_scene(s, a.cache, names, a.gsd_m, extent_m=a.extent_m) for s in val_seeds]
     print(f"data: {len(train)} train / {len(val)} val scenes, {time.perf_counter() - t0:.0f} s")

@@ -108,3 +108,13 @@ def make_scene(
     truth = gpd.read_file(folder / "truth" / "buildings.geojson")
     labels = label_raster(truth.geometry, mt, stack.shape[1:], with_walls=True)
     return Scene(seed, stack, valid, labels, mt)
+
+
+def parse_seeds(spec: str) -> list[int]:
+    """The sample seeds a command-line list names: ``"1000-1039,1900"`` -> 1000 ... 1039, 1900
+    (ranges inclusive)."""
+    out: list[int] = []
+    for part in spec.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out

@@ -23,7 +23,7 @@ from onnxruntime.quantization.shape_inference import quant_pre_process
 from pipeline.segmentation.card import read_card, write_card
 from pipeline.segmentation.infer import normalise
 from pipeline.segmentation.session import resolve_model
-from pipeline.segmentation.train.data import make_scene
+from pipeline.segmentation.train.data import make_scene, parse_seeds
 
 
 class _Reader(CalibrationDataReader):
@@ -43,10 +43,9 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     onnx_path, card_path = resolve_model(a.model)
     card = read_card(card_path)
-    lo, _, hi = a.seeds.partition("-")
     win = card.window_px
     batches = []
-    for s in range(int(lo), int(hi or lo) + 1):
+    for s in parse_seeds(a.seeds):
         sc = make_scene(s, a.cache, card.channel_names, card.gsd_m)
         x = normalise(sc.channels, sc.valid, card)
         for r in range(0, x.shape[1] - win + 1, win):
