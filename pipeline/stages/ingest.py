@@ -288,7 +288,9 @@ def _bin_tasks(ctx: StageContext, pc: PointCloudSurvey, chunks: Sequence[Tile]) 
     ]
 
 
-def _chunk_tasks(ctx: StageContext, chunks: Sequence[Tile]) -> list[TaskSpec]:
+def _chunk_tasks(
+    ctx: StageContext, chunks: Sequence[Tile], params: dict[str, Any]
+) -> list[TaskSpec]:
     """One task per chunk core: every layer warped (rasters) or gridded (points) onto the
     working grid (:func:`ingest_chunk`)."""
     survey: Survey = ctx.survey
@@ -306,7 +308,7 @@ def _chunk_tasks(ctx: StageContext, chunks: Sequence[Tile]) -> list[TaskSpec]:
             "outputs": {
                 layer: str(ctx.out_dir / _chunk_raster(layer, c.id)) for layer in survey.layers
             },
-            "params": ctx.workflow.stages.ingest.model_dump(mode="json"),
+            "params": params,
         }
         inputs = source_paths
         if pc is not None and pc_params is not None:
@@ -327,7 +329,9 @@ def _chunk_tasks(ctx: StageContext, chunks: Sequence[Tile]) -> list[TaskSpec]:
     return specs
 
 
-def _mosaic_tasks(ctx: StageContext, chunks: Sequence[Tile]) -> list[TaskSpec]:
+def _mosaic_tasks(
+    ctx: StageContext, chunks: Sequence[Tile], params: dict[str, Any]
+) -> list[TaskSpec]:
     """One task per layer: its chunks mosaicked into the layer's COG (:func:`ingest_mosaic`)."""
     survey: Survey = ctx.survey
     grid_doc = survey.grid.to_dict()
@@ -345,7 +349,7 @@ def _mosaic_tasks(ctx: StageContext, chunks: Sequence[Tile]) -> list[TaskSpec]:
                     "chunks": parts,
                     "grid": grid_doc,
                     "out_path": str(ctx.out_dir / LAYERS[layer][0]),
-                    "params": ctx.workflow.stages.ingest.model_dump(mode="json"),
+                    "params": params,
                 },
                 outputs=(LAYERS[layer][0],),
                 inputs=tuple(Path(p) for p, _ in parts),
@@ -379,6 +383,7 @@ class IngestStage:
         )
         if survey.point_cloud is not None:
             yield _bin_tasks(ctx, survey.point_cloud, chunks)
-        yield _chunk_tasks(ctx, chunks)
-        yield _mosaic_tasks(ctx, chunks)
+        params = ctx.workflow.stages.ingest.model_dump(mode="json")  # one dump for all tasks
+        yield _chunk_tasks(ctx, chunks, params)
+        yield _mosaic_tasks(ctx, chunks, params)
         return StageOutput(artifacts={layer: LAYERS[layer][0] for layer in survey.layers})

@@ -352,7 +352,11 @@ class _TileOutputs:
 
 
 def _tile_task(
-    ctx: StageContext, rasters: Mapping[str, str], tile: Tile, out: _TileOutputs
+    ctx: StageContext,
+    rasters: Mapping[str, str],
+    tile: Tile,
+    out: _TileOutputs,
+    params: dict[str, Any],
 ) -> TaskSpec:
     """Segment one padded tile window (:func:`segment_tile`)."""
     grid = ctx.survey.grid
@@ -364,7 +368,7 @@ def _tile_task(
             "grid": grid.to_dict(),
             "padded": window_tuple(tile.padded),
             "core": window_tuple(tile.core),
-            "params": ctx.workflow.stages.segment.model_dump(mode="json"),
+            "params": params,
             "footprints_path": str(ctx.out_dir / out.footprints),
             "probability_path": str(ctx.out_dir / out.probability),
             "overview_paths": [str(ctx.out_dir / o) for o in out.overviews],
@@ -470,7 +474,10 @@ class SegmentStage:
         )
         levels = pyramid_levels(grid, [window_tuple(t.core) for t in tiles])
         outputs = [_TileOutputs.of(t, levels) for t in tiles]
-        yield [_tile_task(ctx, rasters, t, out) for t, out in zip(tiles, outputs, strict=True)]
+        params = stage.model_dump(mode="json")  # one dump, shared by every tile task
+        yield [
+            _tile_task(ctx, rasters, t, out, params) for t, out in zip(tiles, outputs, strict=True)
+        ]
         results = yield [
             _merge_task(ctx, tiles, outputs),
             _probability_task(ctx, tiles, outputs, levels),
