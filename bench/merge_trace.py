@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import re
 from collections.abc import Iterable
 from dataclasses import dataclass
@@ -74,10 +75,23 @@ def _chromaticity(rgb: tuple[float, float, float]) -> np.ndarray:
     return c / c.sum()
 
 
-def classify_event(sample: Path, seed: int, detection: str) -> tuple[str, str]:
-    """Class of one merge event and a description of its closest truth pair."""
+@functools.cache
+def _sample(
+    sample: Path, seed: int
+) -> tuple[gpd.GeoDataFrame, gpd.GeoDataFrame, dict[int, tuple[float, float, float]]]:
+    """A sample's detections, truth footprints and roof base colours per truth building id
+    (read and drawn once per seed: a seed can hold several merge events)."""
     dets = gpd.read_file(sample / "out" / "buildings.gpkg", layer="buildings")
     truth = gpd.read_file(sample / "truth" / "buildings.geojson")
+    with rasterio.open(sample / "dsm.tif") as src:
+        b = src.bounds
+    scene = make_scene(seed, b.left, b.bottom, b.right - b.left)
+    return dets, truth, {x.id: x.colour for x in scene.buildings}
+
+
+def classify_event(sample: Path, seed: int, detection: str) -> tuple[str, str]:
+    """Class of one merge event and a description of its closest truth pair."""
+    dets, truth, colour = _sample(sample, seed)
     geom = dets.loc[dets["id"] == detection, "geometry"]
     if geom.empty:
         return "detection not found", ""
@@ -86,11 +100,6 @@ def classify_event(sample: Path, seed: int, detection: str) -> tuple[str, str]:
     under = truth[cover >= 0.5].reset_index(drop=True)
     if len(under) < 2:
         return "fewer than two truth buildings under it", ""
-    with rasterio.open(sample / "dsm.tif") as src:
-        b = src.bounds
-    colour = {
-        x.id: x.colour for x in make_scene(seed, b.left, b.bottom, b.right - b.left).buildings
-    }
     gaps = [
         (under.geometry[i].distance(under.geometry[j]), i, j)
         for i in range(len(under))
